@@ -1,0 +1,27 @@
+# `make test` and `make demo` each build .venv on a fresh machine (Python 3.11 with pip) first.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: test demo bench lint clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -c constraints.txt -e '.[depth,dev]'
+	touch $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+test: lint
+	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(PY) examples/few_shot_regression.py
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_meta_step.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

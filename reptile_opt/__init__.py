@@ -1,0 +1,9 @@
+"""reptile-opt: Reptile meta-learning as a torch.optim optimizer wrapper."""
+
+from .accumulation import GradientAccumulation
+from .errors import NonFiniteError
+from .reptile import ReptileOptimizer
+from .tasks import FineGrainedTasks
+
+__all__ = ["ReptileOptimizer", "FineGrainedTasks", "GradientAccumulation", "NonFiniteError"]
+__version__ = "0.1.0"

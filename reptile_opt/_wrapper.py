@@ -1,0 +1,77 @@
+"""Shared plumbing for optimizers that wrap an inner ``torch.optim.Optimizer``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch.optim import Optimizer
+
+__all__ = ["WrappedOptimizer", "check_inner"]
+
+
+def check_inner(inner: object) -> None:
+    if not isinstance(inner, Optimizer):
+        raise TypeError(
+            f"Invalid inner optimizer: expected a torch.optim.Optimizer, got {type(inner).__name__}"
+        )
+
+
+class WrappedOptimizer(Optimizer):
+    """An Optimizer whose ``param_groups`` and ``state`` *are* those of ``inner``.
+
+    Sharing the group dicts means an ``LRScheduler`` or a user editing ``opt.param_groups``
+    acts on the inner optimizer, and tools that walk ``opt.state`` see the inner state.
+    Subclasses implement ``step`` and a ``_state()``/``_load_state(state_dict)`` pair; this
+    class runs the base class's state_dict hooks around them.
+    """
+
+    def __init__(self, inner: Optimizer) -> None:
+        check_inner(inner)
+        self.inner = inner
+        super().__init__(inner.param_groups, inner.defaults)
+        self.param_groups = inner.param_groups
+        self.state = inner.state
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        # Optimizer.__init__ calls this for the inner optimizer's own groups; those are already
+        # in place. Later calls add the group to the inner optimizer.
+        if not any(param_group is g for g in self.inner.param_groups):
+            self.inner.add_param_group(param_group)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.inner.zero_grad(set_to_none=set_to_none)
+
+    @torch._disable_dynamo
+    def state_dict(self) -> dict[str, Any]:
+        for pre_hook in self._optimizer_state_dict_pre_hooks.values():
+            pre_hook(self)
+        state_dict = self._state()
+        for post_hook in self._optimizer_state_dict_post_hooks.values():
+            result = post_hook(self, state_dict)
+            if result is not None:
+                state_dict = result
+        return state_dict
+
+    @torch._disable_dynamo
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state_dict = dict(state_dict)
+        for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
+            result = pre_hook(self, state_dict)
+            if result is not None:
+                state_dict = result
+        self._load_state(state_dict)
+        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
+            post_hook(self)
+
+    @staticmethod
+    def _require_keys(state_dict: dict[str, Any], keys: tuple[str, ...], owner: str) -> None:
+        missing = [k for k in keys if k not in state_dict]
+        if missing:
+            raise ValueError(f"Invalid {owner} state_dict: missing keys {missing}")
+
+    def __getstate__(self) -> dict[str, Any]:
+        return self.__dict__
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)

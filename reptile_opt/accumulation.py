@@ -1,0 +1,89 @@
+"""GradientAccumulation: the supplement's baseline as an optimizer wrapper.
+
+Gradients of N micro-batches are summed by autograd; every N-th ``step()`` divides them by N
+and steps the inner optimizer once. For N equal micro-batches of a mean loss this is exactly
+one inner step on their concatenation. (To reproduce summed gradients, multiply lr by N.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+
+from ._wrapper import WrappedOptimizer, check_inner
+
+__all__ = ["GradientAccumulation"]
+
+
+class GradientAccumulation(WrappedOptimizer):
+    """Step ``inner`` once per ``accumulation_steps`` calls of ``step()``, on the mean gradient.
+
+    ``zero_grad()`` only clears gradients at the start of an accumulation window, so the usual
+    ``zero_grad(); loss.backward(); step()`` loop accumulates without changes.
+    """
+
+    def __init__(self, inner: Optimizer, accumulation_steps: int) -> None:
+        check_inner(inner)
+        if isinstance(accumulation_steps, bool) or not isinstance(accumulation_steps, int):
+            raise TypeError(f"Invalid accumulation_steps: {accumulation_steps!r} (expected an int)")
+        if accumulation_steps < 1:
+            raise ValueError(f"Invalid accumulation_steps: {accumulation_steps}")
+        self.accumulation_steps = accumulation_steps
+        self.micro_step_count = 0  # micro-batches accumulated in the current window
+        super().__init__(inner)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        if self.micro_step_count == 0:
+            self.inner.zero_grad(set_to_none=set_to_none)
+
+    def step(self, closure: Callable[[], Tensor] | None = None) -> Tensor | None:
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        self.micro_step_count += 1
+        if self.micro_step_count == self.accumulation_steps:
+            grads = [p.grad for p in self._params() if p.grad is not None]
+            if grads:
+                torch._foreach_div_(grads, float(self.accumulation_steps))
+            self.inner.step()
+            self.micro_step_count = 0
+        return loss
+
+    def _params(self) -> list[Tensor]:
+        return [p for g in self.param_groups for p in g["params"]]
+
+    def _state(self) -> dict[str, Any]:
+        # Mid-window, the gradients summed so far are part of the state: resuming needs them.
+        grads = [p.grad for p in self._params()] if self.micro_step_count else []
+        return {
+            "inner": self.inner.state_dict(),
+            "accumulation_steps": self.accumulation_steps,
+            "micro_step_count": self.micro_step_count,
+            "accumulated_grads": grads,
+        }
+
+    def _load_state(self, state_dict: dict[str, Any]) -> None:
+        keys = ("inner", "micro_step_count", "accumulated_grads")
+        self._require_keys(state_dict, keys, "GradientAccumulation")
+        grads = state_dict["accumulated_grads"]
+        params = self._params()
+        if grads and len(grads) != len(params):
+            raise ValueError(
+                f"Invalid GradientAccumulation state_dict: {len(grads)} accumulated gradients "
+                f"for {len(params)} parameters"
+            )
+        self.inner.load_state_dict(state_dict["inner"])
+        self.micro_step_count = int(state_dict["micro_step_count"])
+        for p, g in zip(params, grads):
+            p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
+
+    def __repr__(self) -> str:
+        return (
+            f"GradientAccumulation(inner={type(self.inner).__name__}, "
+            f"accumulation_steps={self.accumulation_steps})"
+        )

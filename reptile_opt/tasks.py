@@ -1,0 +1,102 @@
+"""FineGrainedTasks: turn any iterable of batches into Reptile's task stream.
+
+Each batch (a minibatch of K samples, every one its own fine-grained task) is served for the
+L inner steps of one meta-iteration:
+
+* ``mode="same"`` serves each batch L times (the paper's eq. 1);
+* ``mode="fresh"`` serves L consecutive batches, a new one per inner step (the authors' recipe;
+  with K = 1 it is Lookahead).
+
+``augment`` is applied anew at every inner step (the supplement's task augmentation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+from typing import Generic, TypeVar
+
+__all__ = ["FineGrainedTasks"]
+
+Batch = TypeVar("Batch")
+MODES = ("same", "fresh")
+
+
+class FineGrainedTasks(Generic[Batch]):
+    """An iterable over the batches of inner steps, ``inner_steps`` per meta-iteration.
+
+    Args:
+        iterable: any re-iterable source of batches (a ``DataLoader``, with a
+            ``DistributedSampler`` too: ``set_epoch`` is passed through).
+        inner_steps: L.
+        mode: ``"same"`` or ``"fresh"``.
+        augment: ``batch -> batch``, called at every inner step.
+        drop_last: in ``"fresh"`` mode, drop the batches at the end of an epoch that do not fill
+            a whole meta-iteration (default), so every epoch ends on a meta step. With
+            ``drop_last=False`` they are served, and the optimizer's step counter carries the
+            unfinished meta-iteration into the next epoch.
+    """
+
+    def __init__(
+        self,
+        iterable: Iterable[Batch],
+        inner_steps: int,
+        mode: str = "same",
+        augment: Callable[[Batch], Batch] | None = None,
+        *,
+        drop_last: bool = True,
+    ) -> None:
+        if isinstance(inner_steps, bool) or not isinstance(inner_steps, int):
+            raise TypeError(f"Invalid inner_steps: {inner_steps!r} (expected an int)")
+        if inner_steps < 1:
+            raise ValueError(f"Invalid inner_steps: {inner_steps}")
+        if mode not in MODES:
+            raise ValueError(f"Invalid mode: {mode!r} (expected one of {MODES})")
+        if augment is not None and not callable(augment):
+            raise TypeError(f"Invalid augment: {augment!r} is not callable")
+        self.iterable = iterable
+        self.inner_steps = inner_steps
+        self.mode = mode
+        self.augment = augment
+        self.drop_last = drop_last
+
+    def __iter__(self) -> Iterator[Batch]:
+        if self.mode == "same":
+            for batch in self.iterable:
+                for _ in range(self.inner_steps):
+                    yield self._serve(batch)
+        else:
+            pending: list[Batch] = []
+            for batch in self.iterable:
+                pending.append(batch)
+                if len(pending) == self.inner_steps:
+                    yield from map(self._serve, pending)
+                    pending.clear()
+            if not self.drop_last:
+                yield from map(self._serve, pending)
+
+    def _serve(self, batch: Batch) -> Batch:
+        return batch if self.augment is None else self.augment(batch)
+
+    def __len__(self) -> int:
+        n = len(self.iterable)  # type: ignore[arg-type]  # TypeError if the source has no len
+        if self.mode == "same":
+            return n * self.inner_steps
+        return n - n % self.inner_steps if self.drop_last else n
+
+    @property
+    def meta_iterations(self) -> int:
+        """Meta-iterations per pass (whole ones only)."""
+        return len(self) // self.inner_steps
+
+    def set_epoch(self, epoch: int) -> None:
+        """Forward ``set_epoch`` to a DistributedSampler (or any source that has it)."""
+        for holder in (self.iterable, getattr(self.iterable, "sampler", None),
+                       getattr(self.iterable, "batch_sampler", None)):
+            if hasattr(holder, "set_epoch"):
+                holder.set_epoch(epoch)  # type: ignore[union-attr]
+                return
+
+    def __repr__(self) -> str:
+        return f"FineGrainedTasks(inner_steps={self.inner_steps}, mode={self.mode!r})"
+
+

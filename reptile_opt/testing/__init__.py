@@ -1,0 +1,1 @@
+"""Helpers for property-testing meta-learning loops (needs ``hypothesis``)."""

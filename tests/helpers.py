@@ -1,0 +1,35 @@
+"""Small problems shared by the tests: a quadratic over a list of parameters."""
+
+from __future__ import annotations
+
+import torch
+
+from reptile_opt.testing.strategies import make_inner_optimizer
+
+
+def quadratic_loss(params, targets):
+    return sum(((p - t) ** 2).sum() * (i + 1) for i, (p, t) in enumerate(zip(params, targets)))
+
+
+def clone_params(params):
+    return [torch.nn.Parameter(p.detach().clone()) for p in params]
+
+
+def targets_for(params, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(p.shape, generator=g, dtype=torch.float64).to(p.dtype) for p in params]
+
+
+def inner_step(opt, params, targets):
+    opt.zero_grad()
+    quadratic_loss(params, targets).backward()
+    opt.step()
+
+
+def run_plain(params, targets, name, lr, steps):
+    """θᴸ: the inner optimizer alone for ``steps`` steps from a copy of ``params``."""
+    params = clone_params(params)
+    opt = make_inner_optimizer(name, params, lr)
+    for _ in range(steps):
+        inner_step(opt, params, targets)
+    return [p.detach() for p in params], opt
