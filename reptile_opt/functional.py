@@ -75,9 +75,9 @@ def all_finite(tensors: Sequence[Tensor]) -> bool:
         return True
     with torch.no_grad():
         norms = torch._foreach_norm(list(tensors))
-        by_device: dict[torch.device, list[Tensor]] = {}
-        for n in norms:
-            by_device.setdefault(n.device, []).append(n)
-        if all(bool(torch.stack(ns).isfinite().all()) for ns in by_device.values()):
-            return True
+        try:
+            if bool(torch.stack(norms).isfinite().all()):
+                return True
+        except RuntimeError:  # tensors on several devices: no single stack
+            pass
         return all(bool(t.isfinite().all()) for t in tensors)

@@ -93,12 +93,11 @@ class ReptileOptimizer(WrappedOptimizer):
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         """Add a param group to the inner optimizer, with its slow weights in a new meta group."""
-        if not hasattr(self, "_slow_groups"):  # Optimizer.__init__ registering inner's groups
-            return
         super().add_param_group(param_group)
-        slow = _slow_copy(self.inner.param_groups[-1]["params"])
-        self._slow_groups.append(slow)
-        self.meta_optimizer.add_param_group({"params": slow})
+        for group in self.inner.param_groups[len(self._slow_groups):]:  # new inner groups
+            slow = _slow_copy(group["params"])
+            self._slow_groups.append(slow)
+            self.meta_optimizer.add_param_group({"params": slow})
 
     def meta_parameters(self) -> Iterator[Tensor]:
         """The slow weights θ_meta, in the order of the inner optimizer's parameters."""

@@ -1,0 +1,79 @@
+"""GradientAccumulation: N equal micro-batches of a mean loss ≡ one step on their concatenation."""
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from reptile_opt import GradientAccumulation
+from reptile_opt.testing import strategies as rst
+
+
+def linear(seed):
+    torch.manual_seed(seed)
+    return torch.nn.Linear(3, 2).double()
+
+
+@given(n=st.integers(1, 4), micro=st.integers(1, 3), name=rst.inner_optimizer_names(),
+       windows=st.integers(1, 3), seed=st.integers(0, 100))
+def test_accumulated_micro_batches_equal_the_large_batch(n, micro, name, windows, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(windows, n * micro, 3, generator=g, dtype=torch.float64)
+    y = torch.randn(windows, n * micro, 2, generator=g, dtype=torch.float64)
+
+    big = linear(seed)
+    big_opt = rst.make_inner_optimizer(name, big.parameters(), 0.05)
+    small = linear(seed)
+    opt = GradientAccumulation(rst.make_inner_optimizer(name, small.parameters(), 0.05), n)
+    for w in range(windows):
+        big_opt.zero_grad()
+        torch.nn.functional.mse_loss(big(x[w]), y[w]).backward()
+        big_opt.step()
+        for xm, ym in zip(x[w].chunk(n), y[w].chunk(n)):
+            opt.zero_grad()
+            torch.nn.functional.mse_loss(small(xm), ym).backward()
+            opt.step()
+    for a, b in zip(big.parameters(), small.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_resume_mid_window_keeps_the_accumulated_gradients(tmp_path):
+    data = [(torch.randn(2, 3, dtype=torch.float64), torch.randn(2, 2, dtype=torch.float64))
+            for _ in range(6)]
+
+    def run(model, opt, batches):
+        for xb, yb in batches:
+            opt.zero_grad()
+            torch.nn.functional.mse_loss(model(xb), yb).backward()
+            opt.step()
+
+    straight = linear(0)
+    run(straight, GradientAccumulation(torch.optim.Adam(straight.parameters(), lr=0.1), 4), data)
+
+    first = linear(0)
+    opt = GradientAccumulation(torch.optim.Adam(first.parameters(), lr=0.1), 4)
+    run(first, opt, data[:2])
+    torch.save({"model": first.state_dict(), "opt": opt.state_dict()}, tmp_path / "c.pt")
+    ckpt = torch.load(tmp_path / "c.pt", weights_only=True)
+    second = linear(1)
+    opt2 = GradientAccumulation(torch.optim.Adam(second.parameters(), lr=0.1), 4)
+    second.load_state_dict(ckpt["model"])
+    opt2.load_state_dict(ckpt["opt"])
+    run(second, opt2, data[2:])
+    for a, b in zip(straight.parameters(), second.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_scheduler_and_invalid_arguments():
+    model = linear(0)
+    with pytest.raises(ValueError, match="Invalid accumulation_steps: 0"):
+        GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 0)
+    with pytest.raises(TypeError, match="Invalid accumulation_steps"):
+        GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2.0)
+    with pytest.raises(TypeError, match="Invalid inner optimizer"):
+        GradientAccumulation(model, 2)
+    opt = GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2)
+    sched = torch.optim.lr_scheduler.StepLR(opt, 1, gamma=0.1)
+    opt.step()
+    sched.step()
+    assert opt.inner.param_groups[0]["lr"] == pytest.approx(0.01)

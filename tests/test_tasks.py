@@ -1,0 +1,72 @@
+"""FineGrainedTasks: how batches are served to the inner steps."""
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from torch.utils.data import DataLoader, DistributedSampler, TensorDataset
+
+from reptile_opt import FineGrainedTasks
+
+
+@given(n=st.integers(0, 7), steps=st.integers(1, 4))
+def test_same_mode_serves_each_batch_inner_steps_times(n, steps):
+    tasks = FineGrainedTasks(range(n), steps)
+    assert list(tasks) == [b for b in range(n) for _ in range(steps)]
+    assert len(tasks) == n * steps and tasks.meta_iterations == n
+
+
+@given(n=st.integers(0, 11), steps=st.integers(1, 4), drop_last=st.booleans())
+def test_fresh_mode_serves_a_new_batch_per_step(n, steps, drop_last):
+    tasks = FineGrainedTasks(range(n), steps, mode="fresh", drop_last=drop_last)
+    served = list(tasks)
+    whole = n - n % steps
+    assert served == list(range(whole if drop_last else n))
+    assert len(tasks) == len(served)
+    assert tasks.meta_iterations == n // steps
+
+
+def test_augment_is_applied_anew_at_every_inner_step():
+    calls = []
+
+    def augment(batch):
+        calls.append(batch)
+        return batch + len(calls) * 100
+
+    served = list(FineGrainedTasks([1, 2], 3, augment=augment))
+    assert calls == [1, 1, 1, 2, 2, 2]
+    assert served == [101, 201, 301, 402, 502, 602]
+
+
+def test_a_dataloader_with_a_distributed_sampler():
+    data = TensorDataset(torch.arange(10.0))
+    sampler = DistributedSampler(data, num_replicas=2, rank=1, shuffle=True, seed=0)
+    loader = DataLoader(data, batch_size=2, sampler=sampler)
+    tasks = FineGrainedTasks(loader, 2, mode="fresh")
+    tasks.set_epoch(3)
+    assert sampler.epoch == 3
+    epoch3 = [b[0].tolist() for b in tasks]
+    assert len(epoch3) == len(tasks) == 2  # 5 samples on this rank -> 3 batches -> 2 whole steps
+    tasks.set_epoch(4)
+    assert [b[0].tolist() for b in tasks] != epoch3
+
+
+def test_sources_without_len_still_iterate():
+    tasks = FineGrainedTasks((i for i in range(3)), 2)
+    with pytest.raises(TypeError):
+        len(tasks)
+    assert list(tasks) == [0, 0, 1, 1, 2, 2]
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [
+        (dict(inner_steps=0), ValueError, "Invalid inner_steps: 0"),
+        (dict(inner_steps=1.5), TypeError, "Invalid inner_steps: 1.5"),
+        (dict(inner_steps=2, mode="new"), ValueError, "Invalid mode: 'new'"),
+        (dict(inner_steps=2, augment=5), TypeError, "Invalid augment"),
+    ],
+)
+def test_invalid_arguments(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        FineGrainedTasks([1], **kwargs)
