@@ -101,7 +101,7 @@ def main() -> None:
     runners = {name: cls() for name, cls in VARIANTS.items()}
     n_tensors = len(list(runners["plain SGD"].model.parameters()))
     times: dict[str, list[float]] = {name: [] for name in runners}
-    for name, runner in runners.items():  # warm-up
+    for runner in runners.values():  # warm-up
         for _ in range(3):
             runner.meta_iteration(x, y)
     for _ in range(args.repeats):

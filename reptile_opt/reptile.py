@@ -22,7 +22,7 @@ from ._wrapper import WrappedOptimizer, check_inner
 from .errors import NonFiniteError
 from .functional import all_finite, reptile_update
 
-__all__ = ["ReptileOptimizer"]
+__all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
 
 MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 
@@ -130,20 +130,7 @@ class ReptileOptimizer(WrappedOptimizer):
         if not all_finite(explored):
             self._restore_and_raise(explored, slow_flat, "non-finite weights")
 
-        if self._meta_is_plain_sgd():
-            for fast, slow, meta_group in zip(fast_groups, slow_groups, self.meta_optimizer.param_groups):
-                reptile_update(slow, fast, float(meta_group["lr"]), foreach=self.foreach)
-            # The lerp path stands in for meta_optimizer.step(); tell its LR schedulers so.
-            self.meta_optimizer._opt_called = True  # type: ignore[attr-defined]
-        else:
-            for fast, slow in zip(fast_groups, slow_groups):
-                for s, f in zip(slow, fast):
-                    s.grad = s - f
-            self.meta_optimizer.step()
-            for slow in slow_groups:
-                for s in slow:
-                    s.grad = None
-
+        apply_meta_step(self.meta_optimizer, slow_groups, fast_groups, self.foreach)
         _copy(explored, slow_flat, self.foreach)
         _copy(frozen_slow, frozen_fast, self.foreach)
         self.meta_step_count += 1
@@ -159,14 +146,6 @@ class ReptileOptimizer(WrappedOptimizer):
             frozen_fast += [p for p in group["params"] if not p.requires_grad]
             frozen_slow += [s for p, s in zip(group["params"], slow) if not p.requires_grad]
         return fast_groups, slow_groups, frozen_fast, frozen_slow
-
-    def _meta_is_plain_sgd(self) -> bool:
-        if type(self.meta_optimizer) is not SGD:
-            return False
-        return all(
-            g["momentum"] == 0 and g["weight_decay"] == 0 and not g["nesterov"] and not g["maximize"]
-            for g in self.meta_optimizer.param_groups
-        )
 
     def _end_iteration(self) -> None:
         self._steps_in_iteration = 0
@@ -226,6 +205,43 @@ class ReptileOptimizer(WrappedOptimizer):
             f"(lr={self.meta_optimizer.param_groups[0]['lr']}), "
             f"reset_inner_state={self.reset_inner_state})"
         )
+
+
+def is_plain_sgd(optimizer: Optimizer) -> bool:
+    """True when ``optimizer.step()`` on the pseudo-gradient is exactly a lerp per group."""
+    if type(optimizer) is not SGD:
+        return False
+    return all(
+        g["momentum"] == 0 and g["weight_decay"] == 0 and not g["nesterov"] and not g["maximize"]
+        for g in optimizer.param_groups
+    )
+
+
+@torch.no_grad()
+def apply_meta_step(
+    meta_optimizer: Optimizer,
+    meta_groups: list[list[Tensor]],
+    target_groups: list[list[Tensor]],
+    foreach: bool | None = None,
+) -> None:
+    """Step ``meta_optimizer`` (over ``meta_groups``) with the pseudo-gradient meta − target.
+
+    For plain SGD this is a fused lerp that needs no gradient buffers; any other optimizer gets
+    ``.grad = meta − target`` on each meta tensor, and the gradients are freed afterwards.
+    """
+    if is_plain_sgd(meta_optimizer):
+        for meta, target, group in zip(meta_groups, target_groups, meta_optimizer.param_groups):
+            reptile_update(meta, target, float(group["lr"]), foreach=foreach)
+        # The lerp stands in for meta_optimizer.step(); tell its LR schedulers so.
+        meta_optimizer._opt_called = True  # type: ignore[attr-defined]
+        return
+    for meta, target in zip(meta_groups, target_groups):
+        for m, t in zip(meta, target):
+            m.grad = m - t
+    meta_optimizer.step()
+    for meta in meta_groups:
+        for m in meta:
+            m.grad = None
 
 
 def _slow_copy(params: Iterable[Tensor]) -> list[Tensor]:

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from reptile_opt import FineGrainedTasks, ReptileOptimizer
 from reptile_opt.functional import reptile_update
+from reptile_opt.reptile import is_plain_sgd
 from reptile_opt.testing import strategies as rst
 
 from .helpers import clone_params, inner_step, run_plain, targets_for
@@ -74,7 +75,7 @@ def test_lerp_path_equals_explicit_sgd_meta_optimizer_and_reference(params, name
     reference, _ = reptile_run(params, name, lr, steps, meta_lr, foreach=False)
     sgd = functools.partial(PseudoGradientSGD, lr=meta_lr)
     explicit, opt = reptile_run(params, name, lr, steps, meta_lr, meta_optimizer=sgd)
-    assert not opt._meta_is_plain_sgd()  # the pseudo-gradient path really ran
+    assert not is_plain_sgd(opt.meta_optimizer)  # the pseudo-gradient path really ran
     for f, r, e in zip(fast_path, reference, explicit):
         assert torch.equal(f, r)
         tol = 1e-6 if f.dtype == torch.float32 else 1e-14
