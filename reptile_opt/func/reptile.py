@@ -1,0 +1,162 @@
+"""BatchedReptile: Reptile with one inner trajectory per task, vectorised over tasks.
+
+Each of the K tasks runs its own L inner steps from θ_meta (``torch.func.functional_call`` on
+the model's parameters); the meta optimizer then takes a step with the pseudo-gradient
+θ_meta − mean_k θᴸ_k, which for the default ``SGD(lr=β)`` is
+
+    θ_meta ← θ_meta + β (mean_k θᴸ_k − θ_meta).
+
+This is the original Reptile's batched version. It holds K × parameters of memory for the
+trajectories (``chunk_size`` bounds that); ``ReptileOptimizer`` instead runs one trajectory on
+the mean loss over the K tasks, in the memory of ordinary training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call, grad_and_value, vmap
+from torch.optim import SGD, Optimizer
+
+from ..reptile import apply_meta_step
+from .optimizers import FunctionalOptimizer, sgd
+
+__all__ = ["BatchedReptile", "check_no_training_batchnorm"]
+
+ENGINES = ("vmap", "serial")
+RANDOMNESS = ("error", "different", "same")
+
+
+def check_no_training_batchnorm(model: nn.Module, who: str) -> None:
+    for name, module in model.named_modules():
+        if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.training:
+            raise ValueError(
+                f"{who}: BatchNorm layer {name or type(module).__name__!r} is in training mode; "
+                "per-task trajectories cannot share its running statistics. Put BatchNorm in eval "
+                "mode (model.apply(lambda m: m.eval() if isinstance(m, nn.BatchNorm2d) else None)), "
+                "use GroupNorm/LayerNorm, or use ReptileOptimizer, which runs one shared trajectory."
+            )
+
+
+class BatchedReptile:
+    """Reptile over K tasks per step, each with its own inner trajectory.
+
+    Args:
+        model: an ``nn.Module``; its parameters are θ_meta and are updated in place by ``step``.
+        loss_fn: ``loss_fn(prediction, target) -> scalar``.
+        inner_steps: L, inner steps per task.
+        inner_optimizer: a functional optimizer (``reptile_opt.func.sgd`` / ``adam``), started
+            afresh for every task.
+        meta_lr: β for the default ``SGD(lr=meta_lr)`` meta optimizer.
+        meta_optimizer: a factory ``params -> Optimizer`` over the model's parameters, as in
+            ``ReptileOptimizer``.
+        engine: ``"vmap"`` (vectorised over tasks) or ``"serial"`` (a Python loop; the
+            reference the vmap engine is tested against).
+        chunk_size: tasks per vectorised chunk (vmap engine); bounds memory.
+        randomness: vmap's randomness for dropout and the like: ``"error"``, ``"different"``
+            (independent per task) or ``"same"``.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        loss_fn: Callable[[Tensor, Tensor], Tensor],
+        inner_steps: int,
+        inner_optimizer: FunctionalOptimizer | None = None,
+        meta_lr: float = 1.0,
+        *,
+        meta_optimizer: Callable[[list[dict[str, Any]]], Optimizer] | None = None,
+        engine: str = "vmap",
+        chunk_size: int | None = None,
+        randomness: str = "error",
+    ) -> None:
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"Invalid model: expected an nn.Module, got {type(model).__name__}")
+        if not callable(loss_fn):
+            raise TypeError(f"Invalid loss_fn: {loss_fn!r} is not callable")
+        if isinstance(inner_steps, bool) or not isinstance(inner_steps, int):
+            raise TypeError(f"Invalid inner_steps: {inner_steps!r} (expected an int)")
+        if inner_steps < 1:
+            raise ValueError(f"Invalid inner_steps: {inner_steps}")
+        if not isinstance(meta_lr, (int, float)) or not meta_lr >= 0.0:
+            raise ValueError(f"Invalid meta_lr: {meta_lr}")
+        if inner_optimizer is not None and not isinstance(inner_optimizer, FunctionalOptimizer):
+            raise TypeError("Invalid inner_optimizer: use reptile_opt.func.sgd(...) or adam(...)")
+        if engine not in ENGINES:
+            raise ValueError(f"Invalid engine: {engine!r} (expected one of {ENGINES})")
+        if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+            raise ValueError(f"Invalid chunk_size: {chunk_size}")
+        if randomness not in RANDOMNESS:
+            raise ValueError(f"Invalid randomness: {randomness!r} (expected one of {RANDOMNESS})")
+
+        self.model = model
+        self.loss_fn = loss_fn
+        self.inner_steps = inner_steps
+        self.inner_optimizer = inner_optimizer or sgd(lr=0.02)
+        self.engine = engine
+        self.chunk_size = chunk_size
+        self.randomness = randomness
+        self._names = [n for n, p in model.named_parameters() if p.requires_grad]
+        params = [p for n, p in model.named_parameters() if p.requires_grad]
+        groups = [{"params": params}]
+        self.meta_optimizer = SGD(groups, lr=meta_lr) if meta_optimizer is None else meta_optimizer(groups)
+        if not isinstance(self.meta_optimizer, Optimizer):
+            raise TypeError(
+                f"Invalid meta_optimizer: the factory returned {type(self.meta_optimizer).__name__}, "
+                "not a torch.optim.Optimizer"
+            )
+        self.meta_step_count = 0
+
+    def _trajectory(self, params: dict[str, Tensor], buffers: dict[str, Tensor], x: Tensor, y: Tensor
+                    ) -> tuple[dict[str, Tensor], Tensor]:
+        """One task's L inner steps from ``params``; returns θᴸ and the last inner loss."""
+
+        def task_loss(p: dict[str, Tensor]) -> Tensor:
+            return self.loss_fn(functional_call(self.model, (p, buffers), (x,)), y)
+
+        state = self.inner_optimizer.init(params)
+        loss = x.new_zeros(())
+        for _ in range(self.inner_steps):
+            grads, loss = grad_and_value(task_loss)(params)
+            params, state = self.inner_optimizer.update(grads, state, params)
+        return params, loss
+
+    def explore(self, batch: tuple[Tensor, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
+        """Every task's θᴸ, stacked on a leading K dimension, and every task's last inner loss."""
+        x, y = batch
+        if x.shape[0] != y.shape[0]:
+            raise ValueError(
+                f"Inputs and targets disagree on the number of tasks: {x.shape[0]} != {y.shape[0]}"
+            )
+        check_no_training_batchnorm(self.model, "BatchedReptile")
+        params = {n: p.detach() for n, p in self.model.named_parameters() if n in self._names}
+        buffers = dict(self.model.named_buffers())
+        if self.engine == "vmap":
+            run = vmap(self._trajectory, in_dims=(None, None, 0, 0), chunk_size=self.chunk_size,
+                       randomness=self.randomness)
+            return run(params, buffers, x, y)
+        results = [self._trajectory(params, buffers, x[k], y[k]) for k in range(x.shape[0])]
+        stacked = {n: torch.stack([r[0][n] for r in results]) for n in params}
+        return stacked, torch.stack([r[1] for r in results])
+
+    def step(self, batch: tuple[Tensor, Tensor]) -> Tensor:
+        """One meta-iteration over ``batch = (x, y)`` shaped [K, n, ...]; returns the mean last inner loss."""
+        explored, losses = self.explore(batch)
+        with torch.no_grad():
+            mean = [explored[n].mean(dim=0) for n in self._names]
+            apply_meta_step(self.meta_optimizer, [self.meta_optimizer.param_groups[0]["params"]], [mean])
+        self.meta_step_count += 1
+        return losses.mean().detach()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"meta_optimizer": self.meta_optimizer.state_dict(), "meta_step_count": self.meta_step_count}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        missing = [k for k in ("meta_optimizer", "meta_step_count") if k not in state_dict]
+        if missing:
+            raise ValueError(f"Invalid BatchedReptile state_dict: missing keys {missing}")
+        self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
+        self.meta_step_count = int(state_dict["meta_step_count"])

@@ -1,0 +1,270 @@
+"""The torch.func layer: functional optimizers, BatchedReptile engines, MAML and FOMAML."""
+
+import functools
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from torch import nn
+
+from reptile_opt import ReptileOptimizer
+from reptile_opt.func import MAML, BatchedReptile, adam, per_sample_tasks, sgd, split_support_query
+from reptile_opt.testing import strategies as rst
+
+mse = nn.functional.mse_loss
+
+
+def mlp(width, seed=0, dtype=torch.float32):
+    torch.manual_seed(seed)
+    return nn.Sequential(nn.Linear(2, width), nn.Tanh(), nn.Linear(width, 1)).to(dtype)
+
+
+def task_batch(k, n, seed, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(k, n, 2, generator=g).to(dtype), torch.randn(k, n, 1, generator=g).to(dtype)
+
+
+# --- functional optimizers -----------------------------------------------------------------
+
+optimizer_pairs = st.sampled_from([
+    (lambda: sgd(0.05), functools.partial(torch.optim.SGD, lr=0.05)),
+    (lambda: sgd(0.05, momentum=0.9), functools.partial(torch.optim.SGD, lr=0.05, momentum=0.9)),
+    (lambda: sgd(0.05, momentum=0.9, nesterov=True, weight_decay=0.1),
+     functools.partial(torch.optim.SGD, lr=0.05, momentum=0.9, nesterov=True, weight_decay=0.1)),
+    (lambda: adam(0.01), functools.partial(torch.optim.Adam, lr=0.01)),
+    (lambda: adam(0.01, weight_decay=0.1), functools.partial(torch.optim.Adam, lr=0.01, weight_decay=0.1)),
+    (lambda: adam(0.01, weight_decay=0.1, decoupled_weight_decay=True),
+     functools.partial(torch.optim.AdamW, lr=0.01, weight_decay=0.1)),
+])
+
+
+@given(params=rst.param_lists(dtype=torch.float64), pair=optimizer_pairs, steps=st.integers(1, 6))
+def test_functional_optimizers_follow_torch_optim(params, pair, steps):
+    make_functional, make_torch = pair
+    targets = [torch.randn_like(p) for p in params]
+    torch_params = [nn.Parameter(p.detach().clone()) for p in params]
+    torch_opt = make_torch(torch_params)
+    opt = make_functional()
+    fparams = {str(i): p.detach().clone() for i, p in enumerate(params)}
+    state = opt.init(fparams)
+    for _ in range(steps):
+        torch_opt.zero_grad()
+        sum(((p - t) ** 2 * (1 + p.abs())).sum() for p, t in zip(torch_params, targets)).backward()
+        torch_opt.step()
+        grads = {str(i): 2 * (p - t) * (1 + p.abs()) + ((p - t) ** 2) * torch.sign(p)
+                 for i, (p, t) in enumerate(zip(fparams.values(), targets))}
+        fparams, state = opt.update(grads, state, fparams)
+    for i, p in enumerate(torch_params):
+        torch.testing.assert_close(fparams[str(i)], p.detach(), rtol=1e-6, atol=1e-6)
+
+
+def test_functional_optimizer_arguments_are_checked():
+    with pytest.raises(ValueError, match="Invalid learning rate: -1"):
+        sgd(-1)
+    with pytest.raises(ValueError, match="Invalid beta parameter at index 1: 1.0"):
+        adam(betas=(0.9, 1.0))
+
+
+# --- BatchedReptile ------------------------------------------------------------------------
+
+
+@given(width=st.integers(1, 6), k=st.integers(1, 5), n=st.integers(1, 4), steps=st.integers(1, 3),
+       meta_lr=rst.meta_lrs(), seed=st.integers(0, 1000), use_adam=st.booleans())
+def test_vmap_and_serial_engines_agree(width, k, n, steps, meta_lr, seed, use_adam):
+    batch = task_batch(k, n, seed)
+    results = []
+    for engine in ("vmap", "serial"):
+        model = mlp(width, seed)
+        inner = adam(0.01) if use_adam else sgd(0.05, momentum=0.5)
+        br = BatchedReptile(model, mse, steps, inner, meta_lr, engine=engine)
+        br.step(batch)
+        results.append([p.detach() for p in model.parameters()])
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+@given(k=st.integers(1, 4), steps=st.integers(1, 3), meta_lr=rst.meta_lrs(), seed=st.integers(0, 100))
+def test_meta_update_is_the_interpolation_toward_the_mean_trajectory(k, steps, meta_lr, seed):
+    x, y = task_batch(k, 3, seed, torch.float64)
+    finals = []
+    for task in range(k):  # each task's trajectory with torch.optim
+        model = mlp(3, seed, torch.float64)
+        opt = torch.optim.SGD(model.parameters(), lr=0.1)
+        for _ in range(steps):
+            opt.zero_grad()
+            mse(model(x[task]), y[task]).backward()
+            opt.step()
+        finals.append([p.detach() for p in model.parameters()])
+    model = mlp(3, seed, torch.float64)
+    start = [p.detach().clone() for p in model.parameters()]
+    BatchedReptile(model, mse, steps, sgd(0.1), meta_lr, chunk_size=2).step((x, y))
+    for i, (s, p) in enumerate(zip(start, model.parameters())):
+        mean = torch.stack([f[i] for f in finals]).mean(0)
+        torch.testing.assert_close(p.detach(), s + meta_lr * (mean - s), rtol=1e-10, atol=1e-12)
+
+
+def test_one_task_equals_reptile_optimizer():
+    x, y = task_batch(1, 4, 0)
+    model = mlp(4)
+    opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 3, 0.5, reset_inner_state=True)
+    for _ in range(3):
+        opt.zero_grad()
+        mse(model(x[0]), y[0]).backward()
+        opt.step()
+    other = mlp(4)
+    BatchedReptile(other, mse, 3, adam(0.01), 0.5).step((x, y))
+    for a, b in zip(model.parameters(), other.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+
+
+def test_training_batchnorm_gets_a_clear_error_and_eval_batchnorm_works():
+    model = nn.Sequential(nn.Linear(2, 3), nn.BatchNorm1d(3), nn.Linear(3, 1))
+    br = BatchedReptile(model, mse, 2)
+    with pytest.raises(ValueError, match="BatchNorm layer '1' is in training mode.*GroupNorm"):
+        br.step(task_batch(2, 4, 0))
+    model[1].eval()
+    br.step(task_batch(2, 4, 0))
+
+
+def test_dropout_randomness_is_configurable():
+    model = nn.Sequential(nn.Linear(2, 8), nn.Dropout(0.5), nn.Linear(8, 1))
+    with pytest.raises(RuntimeError, match="randomness"):
+        BatchedReptile(model, mse, 1).step(task_batch(2, 3, 0))
+    BatchedReptile(model, mse, 1, randomness="different").step(task_batch(2, 3, 0))
+
+
+@pytest.mark.parametrize("engine", ["vmap", "serial"])
+def test_state_round_trip_resumes_bit_exactly(tmp_path, engine):
+    batches = [task_batch(3, 2, s) for s in range(4)]
+    factory = functools.partial(torch.optim.Adam, lr=0.01)
+
+    def make(seed=0):
+        model = mlp(3, seed)
+        return model, BatchedReptile(model, mse, 2, sgd(0.1), meta_optimizer=factory, engine=engine)
+
+    straight, br = make()
+    for b in batches:
+        br.step(b)
+    first, br1 = make()
+    for b in batches[:2]:
+        br1.step(b)
+    torch.save({"model": first.state_dict(), "br": br1.state_dict()}, tmp_path / "c.pt")
+    ckpt = torch.load(tmp_path / "c.pt", weights_only=True)
+    second, br2 = make(seed=9)
+    second.load_state_dict(ckpt["model"])
+    br2.load_state_dict(ckpt["br"])
+    for b in batches[2:]:
+        br2.step(b)
+    assert br2.meta_step_count == 4
+    for a, b in zip(straight.parameters(), second.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_batched_reptile_arguments_are_checked():
+    model = mlp(2)
+    with pytest.raises(ValueError, match="Invalid engine: 'loop'"):
+        BatchedReptile(model, mse, 1, engine="loop")
+    with pytest.raises(ValueError, match="Invalid inner_steps: 0"):
+        BatchedReptile(model, mse, 0)
+    with pytest.raises(ValueError, match="Invalid meta_lr: -1"):
+        BatchedReptile(model, mse, 1, meta_lr=-1)
+    with pytest.raises(TypeError, match="Invalid inner_optimizer"):
+        BatchedReptile(model, mse, 1, torch.optim.SGD(model.parameters(), lr=0.1))
+
+
+# --- MAML ----------------------------------------------------------------------------------
+
+
+def test_second_order_maml_passes_gradcheck_through_two_inner_steps():
+    model = mlp(3, dtype=torch.float64)
+    maml = MAML(model, mse, inner_steps=2, inner_lr=0.1)
+    support, query = split_support_query(*task_batch(2, 6, 0, torch.float64))
+    names = [n for n, _ in model.named_parameters()]
+
+    def meta_loss(*tensors):
+        return maml.meta_loss(dict(zip(names, tensors)), support, query)
+
+    inputs = tuple(p.detach().clone().requires_grad_() for p in model.parameters())
+    assert torch.autograd.gradcheck(meta_loss, inputs, eps=1e-6, atol=1e-5)
+
+
+def reference_maml_grads(model, support, query, steps, lr, first_order):
+    """MAML written with torch.autograd.grad, one task at a time."""
+    params = list(model.parameters())
+    total = [torch.zeros_like(p) for p in params]
+    k = support[0].shape[0]
+    names = [n for n, _ in model.named_parameters()]
+
+    def loss_at(weights, x, y):
+        return mse(torch.func.functional_call(model, dict(zip(names, weights)), (x,)), y)
+
+    for t in range(k):
+        fast = params
+        for _ in range(steps):
+            grads = torch.autograd.grad(loss_at(fast, support[0][t], support[1][t]), fast,
+                                        create_graph=not first_order)
+            fast = [p - lr * g for p, g in zip(fast, grads)]
+        query_loss = loss_at(fast, query[0][t], query[1][t])
+        for acc, g in zip(total, torch.autograd.grad(query_loss, params)):
+            acc += g / k
+    return total
+
+
+@pytest.mark.parametrize("first_order", [False, True])
+def test_maml_matches_an_autograd_reference(first_order):
+    support, query = split_support_query(*task_batch(3, 6, 1, torch.float64))
+    model = mlp(4, dtype=torch.float64)
+    expected = reference_maml_grads(model, support, query, 2, 0.1, first_order)
+    MAML(model, mse, inner_steps=2, inner_lr=0.1, first_order=first_order).step(support, query)
+    for p, e in zip(model.parameters(), expected):
+        torch.testing.assert_close(p.grad, e, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("first_order", [False, True])
+def test_maml_on_linear_regression_equals_the_closed_form(first_order):
+    g = torch.Generator().manual_seed(3)
+    xs, xq = torch.randn(1, 5, 3, generator=g, dtype=torch.float64), torch.randn(1, 4, 3, generator=g,
+                                                                                    dtype=torch.float64)
+    ys, yq = torch.randn(1, 5, 1, generator=g, dtype=torch.float64), torch.randn(1, 4, 1, generator=g,
+                                                                                    dtype=torch.float64)
+    model = nn.Linear(3, 1, bias=False).double()
+    w = model.weight.detach().T.clone()  # [3, 1]
+    alpha = 0.05
+    n_s, n_q = xs.shape[1], xq.shape[1]  # mse averages over the samples
+    hessian = 2 * xs[0].T @ xs[0] / n_s
+    adapted = w - alpha * 2 * xs[0].T @ (xs[0] @ w - ys[0]) / n_s
+    query_grad = 2 * xq[0].T @ (xq[0] @ adapted - yq[0]) / n_q
+    identity = torch.eye(3, dtype=torch.float64)
+    expected = query_grad if first_order else (identity - alpha * hessian) @ query_grad
+    MAML(model, mse, inner_steps=1, inner_lr=alpha, first_order=first_order).step((xs, ys), (xq, yq))
+    torch.testing.assert_close(model.weight.grad.T, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_adapt_returns_the_fine_tuned_parameters():
+    model = mlp(3, dtype=torch.float64)
+    x, y = task_batch(1, 5, 2, torch.float64)
+    adapted = MAML(model, mse, inner_steps=1, inner_lr=0.1).adapt((x[0], y[0]), steps=3)
+    copy = mlp(3, dtype=torch.float64)
+    opt = torch.optim.SGD(copy.parameters(), lr=0.1)
+    for _ in range(3):
+        opt.zero_grad()
+        mse(copy(x[0]), y[0]).backward()
+        opt.step()
+    for (name, p) in copy.named_parameters():
+        torch.testing.assert_close(adapted[name].detach(), p.detach(), rtol=1e-12, atol=1e-12)
+
+
+# --- task helpers --------------------------------------------------------------------------
+
+
+def test_task_helpers():
+    x, y = torch.arange(12.0).view(6, 2), torch.arange(6.0).view(6, 1)
+    xt, yt = per_sample_tasks(x, y)
+    assert xt.shape == (6, 1, 2) and yt.shape == (6, 1, 1)
+    (xs, ys), (xq, yq) = split_support_query(x.view(3, 2, 2), y.view(3, 2, 1))
+    assert xs.shape == (3, 1, 2) and torch.equal(xq[:, 0], x.view(3, 2, 2)[:, 1])
+    (fs,), (fq,) = split_support_query(x, dim=0)
+    assert torch.equal(torch.cat([fs, fq]), x)
+    with pytest.raises(ValueError, match="Invalid support size: 2"):
+        split_support_query(x.view(3, 2, 2), support=2)
