@@ -1,0 +1,1 @@
+"""Single-image depth prediction recipes built on reptile_opt."""
