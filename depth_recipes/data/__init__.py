@@ -48,13 +48,6 @@ def create_dataset(name: str, split: str, **kwargs) -> Dataset:
     return _REGISTRY[name](split, **kwargs)
 
 
-def _split_file(split: str, kwargs: dict) -> dict:
-    kwargs.setdefault("split_file", None)
-    if kwargs["split_file"] is None:
-        raise ValueError(f"SimSIN needs split_file=<the list for split {split!r}>")
-    return kwargs
-
-
 @register_dataset("nyuv2")
 def _nyuv2(split: str, *, format: str = "mat", **kwargs) -> Dataset:
     if format == "mat":
@@ -73,13 +66,12 @@ def _hypersim(split: str, **kwargs) -> Dataset:
 
 
 @register_dataset("replica")
-def _replica(split: str, **kwargs) -> Dataset:
-    return SimSINDataset(**_split_file(split, kwargs))
-
-
 @register_dataset("hm3d")
-def _hm3d(split: str, **kwargs) -> Dataset:
-    return SimSINDataset(**_split_file(split, kwargs))
+def _simsin(split: str, *, root=None, split_file=None, **kwargs) -> Dataset:
+    # SimSIN has no official split: the caller's list file (the DistDepth release's) defines it.
+    if split_file is None:
+        raise ValueError(f"SimSIN (replica/hm3d) needs split_file=<list of frames for split {split!r}>")
+    return SimSINDataset(root, split_file, **kwargs)
 
 
 @register_dataset("va")

@@ -87,10 +87,11 @@ def read_pfm(path: str | os.PathLike) -> Tensor:
         if dims is None:
             raise DatasetFileError(f"PFM file {path} has a malformed size line")
         width, height = int(dims.group(1)), int(dims.group(2))
-        data = np.frombuffer(f.read(), dtype="<f4" if scale < 0 else ">f4")
-    if data.size != width * height * channels:
-        raise DatasetFileError(
-            f"PFM file {path} is truncated: {data.size} values for {height} × {width} × {channels}")
+        payload = f.read()
+    if len(payload) != width * height * channels * 4:
+        raise DatasetFileError(f"PFM file {path} is truncated or padded: {len(payload)} bytes for "
+                               f"{height} × {width} × {channels} float32 values")
+    data = np.frombuffer(payload, dtype="<f4" if scale < 0 else ">f4")
     image = data.reshape(height, width, channels)[::-1].astype(np.float32)
     return torch.from_numpy(image.copy()).permute(2, 0, 1)
 

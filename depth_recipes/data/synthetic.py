@@ -166,7 +166,8 @@ def _textures(scene: Scene, surface: Tensor, a: Tensor, b: Tensor, g: torch.Gene
 
 def render_view(scene: Scene, preset: Preset, environment: int, view: int, size: tuple[int, int],
                 seed: int = 0, name: str = "") -> dict:
-    """Image, planar depth, valid mask and intrinsics of one view of ``scene``."""
+    """Image, planar depth, valid mask, intrinsics and pose (camera-to-world, 4 × 4; camera x right,
+    y down, z forward; world y up) of one view of ``scene``."""
     g = _generator("view", name, seed, environment, view)
     h, w = size
     fov = math.radians(float(_uniform(g, *preset.fov_deg)))
@@ -245,8 +246,10 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
             y0, x0 = int(torch.randint(0, h, (), generator=g)), int(torch.randint(0, w, (), generator=g))
             valid[:, y0 : y0 + h // 10 + 1, x0 : x0 + w // 8 + 1] = False
         valid &= depth <= 8.0
+    pose = torch.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, eye
     return {"image": image, "depth": depth, "valid": valid, "intrinsics": intrinsics_matrix(fx, fy, cx, cy),
-            "name": f"{name}/env{environment:04d}/view{view:04d}"}
+            "pose": pose, "name": f"{name}/env{environment:04d}/view{view:04d}"}
 
 
 class SyntheticDataset(DepthDataset):
