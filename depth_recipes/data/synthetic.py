@@ -21,6 +21,7 @@ share an environment.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import zlib
@@ -74,7 +75,7 @@ def _uniform(g: torch.Generator, low: float, high: float, *shape: int) -> Tensor
     return low + (high - low) * torch.rand(shape or (), generator=g)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Scene:
     size: Tensor  # room extents (x, y, z); the room spans [0, size]
     box_lo: Tensor  # furniture boxes, [B, 3]
@@ -88,6 +89,7 @@ class Scene:
     light_strength: float
 
 
+@functools.lru_cache(maxsize=4096)  # layouts are deterministic per environment: draw each once
 def make_scene(preset: Preset, environment: int, seed: int = 0, name: str = "") -> Scene:
     g = _generator("scene", name, seed, environment)
     size = torch.stack([_uniform(g, *preset.room_width), _uniform(g, *preset.room_height),
@@ -150,7 +152,7 @@ def _rotation(yaw: float, pitch: float, roll: float) -> Tensor:
 
 
 def _textures(scene: Scene, surface: Tensor, a: Tensor, b: Tensor, g: torch.Generator) -> Tensor:
-    """Per-pixel colour [N, 3] from each pixel's surface id and in-face coordinates (a, b)."""
+    """Per-pixel colour [3, N] from each pixel's surface id and in-face coordinates (a, b)."""
     period = scene.period.index_select(0, surface)
     kind = scene.pattern.index_select(0, surface)
     phase_a, phase_b = a / period, b / period
@@ -159,9 +161,9 @@ def _textures(scene: Scene, surface: Tensor, a: Tensor, b: Tensor, g: torch.Gene
     grain = 0.5 + 0.5 * torch.sin(2 * math.pi * (phase_a * 4 + 0.6 * torch.sin(phase_b * 3)))
     noise = torch.frac(torch.sin((a * 12.9898 + b * 78.233) * 7.0) * 43758.5453).abs()
     mix = torch.where(kind == 1, stripes, torch.where(kind == 2, checks, torch.where(kind == 3, grain, noise)))
-    mix = torch.where(kind == 0, 0.0, mix)[:, None]
-    first, second = scene.colors.unbind(1)
-    return torch.lerp(first.index_select(0, surface), second.index_select(0, surface), mix)
+    mix = torch.where(kind == 0, 0.0, mix)
+    first, second = scene.colors.permute(1, 2, 0)  # each [3, S]: channels first, gathers along N
+    return torch.lerp(first.index_select(1, surface), second.index_select(1, surface), mix)
 
 
 def render_view(scene: Scene, preset: Preset, environment: int, view: int, size: tuple[int, int],
@@ -187,7 +189,7 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
     # Axis-first layout ([3, N]): reductions over the three axes become elementwise ops.
     rays_cam = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)]).reshape(3, -1)
     d = rot @ rays_cam  # world directions whose camera z is 1: ray parameter t = planar depth
-    d = torch.where(d.abs() < 1e-9, 1e-9, d)
+    d.masked_fill_(d == 0, 1e-12)  # keeps 1/d finite in sign for axis-parallel rays
     inv = 1.0 / d
     eye_c = eye[:, None]
 
@@ -225,17 +227,17 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
         along = torch.where(face < 2, scene.size[2], scene.size[0])
         on = ((wall_index == face.long()) & ((a - ca * along).abs() < half_w)
               & ((b - cb * scene.size[1]).abs() < half_h))  # [P, N]
-        colours = torch.cat([grey, 1 - grey, 0.5 * grey + 0.25], dim=1)  # [P, 3]
-        topmost = (on.long() * torch.arange(len(colours))[:, None]).amax(0)  # the last painting hung wins
-        painted = colours.index_select(0, topmost) * (0.6 + 0.4 * torch.sin(a * 9)[:, None] ** 2)
-        albedo = torch.where(on.any(0)[:, None], painted, albedo)
+        colours = torch.cat([grey, 1 - grey, 0.5 * grey + 0.25], dim=1).T  # [3, P]
+        topmost = (on.long() * torch.arange(colours.shape[1])[:, None]).amax(0)  # the last painting hung wins
+        painted = colours.index_select(1, topmost) * (0.6 + 0.4 * torch.sin(a * 9) ** 2)
+        albedo = torch.where(on.any(0), painted, albedo)
 
     to_light = scene.light[:, None] - torch.stack([x, y, z])
     distance2 = (to_light**2).sum(0)
     facing = to_light.gather(0, normal_axis[None])[0] * normal_sign  # normal · (light − point)
     lambert = (facing / distance2.sqrt()).clamp(min=0)
     shade = scene.ambient + scene.light_strength * lambert * 6.0 / (3.0 + distance2)
-    image = (albedo * shade[:, None]).clamp(0, 1).T.reshape(3, h, w)
+    image = (albedo * shade).clamp(0, 1).reshape(3, h, w)
     depth = t.reshape(1, h, w)
 
     valid = torch.ones_like(depth, dtype=torch.bool)
