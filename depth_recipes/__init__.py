@@ -1,1 +1,5 @@
-"""Single-image depth prediction recipes built on reptile_opt."""
+"""Single-image depth prediction on reptile_opt: DepthNet, the evaluation protocol, datasets."""
+
+from .models import DepthNet
+
+__all__ = ["DepthNet"]
