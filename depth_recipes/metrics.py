@@ -76,7 +76,7 @@ def per_image_metrics(pred: Tensor, gt: Tensor, *, cap: float = 10.0, median_sca
                       crop: Crop = None, valid: Tensor | None = None, min_depth: float = 1e-3
                       ) -> tuple[list[dict[str, float]], list[int]]:
     """Metrics of every image in the batch and its valid-pixel count (images with none are skipped)."""
-    pred, gt = _as_batch(pred).double(), _as_batch(gt).double()
+    pred, gt = _as_batch(pred.detach()).double(), _as_batch(gt.detach()).double()
     if pred.shape[0] != gt.shape[0]:
         raise ValueError(f"pred and gt differ in batch size: {pred.shape[0]} != {gt.shape[0]}")
     if pred.shape[-2:] != gt.shape[-2:]:
