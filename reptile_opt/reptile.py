@@ -20,7 +20,7 @@ from torch.optim import SGD, Optimizer
 
 from ._wrapper import WrappedOptimizer, check_inner
 from .errors import NonFiniteError
-from .functional import all_finite, reptile_update
+from .functional import _multi_tensor_reptile_update, _single_tensor_reptile_update, all_finite
 
 __all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
 
@@ -141,10 +141,15 @@ class ReptileOptimizer(WrappedOptimizer):
     def _split_frozen(self) -> tuple[list[list[Tensor]], list[list[Tensor]], list[Tensor], list[Tensor]]:
         fast_groups, slow_groups, frozen_fast, frozen_slow = [], [], [], []
         for group, slow in zip(self.param_groups, self._slow_groups):
-            fast_groups.append([p for p in group["params"] if p.requires_grad])
-            slow_groups.append([s for p, s in zip(group["params"], slow) if p.requires_grad])
-            frozen_fast += [p for p in group["params"] if not p.requires_grad]
-            frozen_slow += [s for p, s in zip(group["params"], slow) if not p.requires_grad]
+            params = group["params"]
+            if all(p.requires_grad for p in params):  # the common case: no list building
+                fast_groups.append(params)
+                slow_groups.append(slow)
+                continue
+            fast_groups.append([p for p in params if p.requires_grad])
+            slow_groups.append([s for p, s in zip(params, slow) if p.requires_grad])
+            frozen_fast += [p for p in params if not p.requires_grad]
+            frozen_slow += [s for p, s in zip(params, slow) if not p.requires_grad]
         return fast_groups, slow_groups, frozen_fast, frozen_slow
 
     def _end_iteration(self) -> None:
@@ -230,8 +235,10 @@ def apply_meta_step(
     ``.grad = meta − target`` on each meta tensor, and the gradients are freed afterwards.
     """
     if is_plain_sgd(meta_optimizer):
+        update = _single_tensor_reptile_update if foreach is False else _multi_tensor_reptile_update
         for meta, target, group in zip(meta_groups, target_groups, meta_optimizer.param_groups):
-            reptile_update(meta, target, float(group["lr"]), foreach=foreach)
+            if meta:  # the groups match by construction: skip reptile_update's argument checks
+                update(meta, target, float(group["lr"]))
         # The lerp stands in for meta_optimizer.step(); tell its LR schedulers so.
         meta_optimizer._opt_called = True  # type: ignore[attr-defined]
         return
