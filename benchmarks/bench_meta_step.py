@@ -4,7 +4,7 @@ A 121-tensor MLP (60 × Linear(64, 64) and a bias-free Linear(64, 1) head), batc
 SGD steps, one thread. Variants run interleaved (A B C D A B C D ...) so that machine noise hits
 all of them alike; we report medians and ratios to plain SGD.
 
-    .venv/bin/python benchmarks/bench_meta_step.py [--repeats 40] [--iterations 5]
+    .venv/bin/python benchmarks/bench_meta_step.py [--repeats 40] [--iterations 5] [--breakdown]
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import time
 import torch
 from torch import nn
 
+import reptile_opt.reptile as reptile_module
 from reptile_opt import ReptileOptimizer
 
 L, BATCH, META_LR, LR = 4, 4, 0.5, 1e-3
@@ -77,8 +78,29 @@ class PaperPseudoCode:
         self.meta_optimizer.step()
 
 
+class ReptileNoMetaStep(Plain):
+    """Breakdown: the wrapper's per-inner-step cost alone (the meta step never comes)."""
+
+    def __init__(self):
+        super().__init__()
+        self.opt = ReptileOptimizer(self.opt, 10**9, META_LR)
+
+
+class ReptileNoCheck(Reptile):
+    """Breakdown: the meta step without its non-finite check (not a supported mode)."""
+
+    def meta_iteration(self, x, y):
+        checked = reptile_module.all_finite
+        reptile_module.all_finite = lambda tensors: True
+        try:
+            super().meta_iteration(x, y)
+        finally:
+            reptile_module.all_finite = checked
+
+
 VARIANTS = {"plain SGD": Plain, "ReptileOptimizer": Reptile, "paper pseudo-code": PaperPseudoCode,
             "timm Lookahead": TimmLookahead}
+BREAKDOWN = {"Reptile, no meta step": ReptileNoMetaStep, "Reptile, no check": ReptileNoCheck}
 
 
 def extra_bytes(opt: ReptileOptimizer) -> tuple[int, int]:
@@ -95,10 +117,12 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=40)
     parser.add_argument("--iterations", type=int, default=5, help="meta-iterations per timing")
+    parser.add_argument("--breakdown", action="store_true", help="also time Reptile without parts of it")
     args = parser.parse_args()
     torch.set_num_threads(1)
     x, y = torch.randn(BATCH, 64), torch.randn(BATCH, 1)
-    runners = {name: cls() for name, cls in VARIANTS.items()}
+    variants = {**VARIANTS, **(BREAKDOWN if args.breakdown else {})}
+    runners = {name: cls() for name, cls in variants.items()}
     n_tensors = len(list(runners["plain SGD"].model.parameters()))
     times: dict[str, list[float]] = {name: [] for name in runners}
     for runner in runners.values():  # warm-up
@@ -116,10 +140,10 @@ def main() -> None:
           f"{args.repeats} interleaved repeats of {args.iterations} meta-iterations")
     base = statistics.median(times["plain SGD"])
     reptile = statistics.median(times["ReptileOptimizer"])
-    print(f"{'variant':20s} {'median ms':>10s} {'/ plain':>8s} {'Reptile / this':>15s}")
+    print(f"{'variant':22s} {'median ms':>10s} {'/ plain':>8s} {'Reptile / this':>15s}")
     for name, ts in times.items():
         med = statistics.median(ts)
-        print(f"{name:20s} {med * 1e3:10.3f} {med / base:8.3f} {reptile / med:15.3f}")
+        print(f"{name:22s} {med * 1e3:10.3f} {med / base:8.3f} {reptile / med:15.3f}")
     held, model_bytes = extra_bytes(runners["ReptileOptimizer"].opt)
     print(f"memory held by the default meta step: {held} bytes = {held / model_bytes:.3f} × parameters")
 
