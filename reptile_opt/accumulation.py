@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
+from ._checks import check_count
 from ._wrapper import WrappedOptimizer, check_inner
 
 __all__ = ["GradientAccumulation"]
@@ -28,10 +29,7 @@ class GradientAccumulation(WrappedOptimizer):
 
     def __init__(self, inner: Optimizer, accumulation_steps: int) -> None:
         check_inner(inner)
-        if isinstance(accumulation_steps, bool) or not isinstance(accumulation_steps, int):
-            raise TypeError(f"Invalid accumulation_steps: {accumulation_steps!r} (expected an int)")
-        if accumulation_steps < 1:
-            raise ValueError(f"Invalid accumulation_steps: {accumulation_steps}")
+        check_count("accumulation_steps", accumulation_steps)
         self.accumulation_steps = accumulation_steps
         self.micro_step_count = 0  # micro-batches accumulated in the current window
         super().__init__(inner)

@@ -14,6 +14,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ._checks import check_rate
+
 __all__ = ["reptile_update", "all_finite"]
 
 
@@ -32,8 +34,7 @@ def reptile_update(
         meta_lr: β ≥ 0. β = 1 copies θᴸ, β = 0 leaves θ_meta unchanged.
         foreach: use the fused multi-tensor kernel (default: True).
     """
-    if not 0.0 <= meta_lr:
-        raise ValueError(f"Invalid meta_lr: {meta_lr}")
+    check_rate("meta_lr", meta_lr)
     if len(meta_params) != len(explored_params):
         raise ValueError(
             f"meta_params and explored_params differ in length: "

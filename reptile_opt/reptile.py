@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 from torch.optim import SGD, Optimizer
 
+from ._checks import check_count, check_rate
 from ._wrapper import WrappedOptimizer, check_inner
 from .errors import NonFiniteError
 from .functional import _multi_tensor_reptile_update, _single_tensor_reptile_update, all_finite
@@ -59,12 +60,8 @@ class ReptileOptimizer(WrappedOptimizer):
         foreach: bool | None = None,
     ) -> None:
         check_inner(inner)
-        if isinstance(inner_steps, bool) or not isinstance(inner_steps, int):
-            raise TypeError(f"Invalid inner_steps: {inner_steps!r} (expected an int)")
-        if inner_steps < 1:
-            raise ValueError(f"Invalid inner_steps: {inner_steps}")
-        if not isinstance(meta_lr, (int, float)) or isinstance(meta_lr, bool) or not meta_lr >= 0.0:
-            raise ValueError(f"Invalid meta_lr: {meta_lr}")
+        check_count("inner_steps", inner_steps)
+        check_rate("meta_lr", meta_lr)
         if meta_optimizer is not None and not callable(meta_optimizer):
             raise TypeError(f"Invalid meta_optimizer: {meta_optimizer!r} is not callable")
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator
 from typing import Generic, TypeVar
 
+from ._checks import check_count
+
 __all__ = ["FineGrainedTasks"]
 
 Batch = TypeVar("Batch")
@@ -45,10 +47,7 @@ class FineGrainedTasks(Generic[Batch]):
         *,
         drop_last: bool = True,
     ) -> None:
-        if isinstance(inner_steps, bool) or not isinstance(inner_steps, int):
-            raise TypeError(f"Invalid inner_steps: {inner_steps!r} (expected an int)")
-        if inner_steps < 1:
-            raise ValueError(f"Invalid inner_steps: {inner_steps}")
+        check_count("inner_steps", inner_steps)
         if mode not in MODES:
             raise ValueError(f"Invalid mode: {mode!r} (expected one of {MODES})")
         if augment is not None and not callable(augment):

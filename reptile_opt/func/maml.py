@@ -13,6 +13,7 @@ from collections.abc import Callable
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
+from .._checks import check_count, check_rate
 from .reptile import RANDOMNESS, check_no_training_batchnorm
 
 __all__ = ["MAML"]
@@ -38,12 +39,8 @@ class MAML:
     ) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"Invalid model: expected an nn.Module, got {type(model).__name__}")
-        if isinstance(inner_steps, bool) or not isinstance(inner_steps, int):
-            raise TypeError(f"Invalid inner_steps: {inner_steps!r} (expected an int)")
-        if inner_steps < 1:
-            raise ValueError(f"Invalid inner_steps: {inner_steps}")
-        if not inner_lr >= 0.0:
-            raise ValueError(f"Invalid inner_lr: {inner_lr}")
+        check_count("inner_steps", inner_steps)
+        check_rate("inner_lr", inner_lr)
         if randomness not in RANDOMNESS:
             raise ValueError(f"Invalid randomness: {randomness!r} (expected one of {RANDOMNESS})")
         self.model = model

@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad_and_value, vmap
 from torch.optim import SGD, Optimizer
 
+from .._checks import check_count, check_rate
 from ..reptile import apply_meta_step
 from .optimizers import FunctionalOptimizer, sgd
 
@@ -77,12 +78,8 @@ class BatchedReptile:
             raise TypeError(f"Invalid model: expected an nn.Module, got {type(model).__name__}")
         if not callable(loss_fn):
             raise TypeError(f"Invalid loss_fn: {loss_fn!r} is not callable")
-        if isinstance(inner_steps, bool) or not isinstance(inner_steps, int):
-            raise TypeError(f"Invalid inner_steps: {inner_steps!r} (expected an int)")
-        if inner_steps < 1:
-            raise ValueError(f"Invalid inner_steps: {inner_steps}")
-        if not isinstance(meta_lr, (int, float)) or not meta_lr >= 0.0:
-            raise ValueError(f"Invalid meta_lr: {meta_lr}")
+        check_count("inner_steps", inner_steps)
+        check_rate("meta_lr", meta_lr)
         if inner_optimizer is not None and not isinstance(inner_optimizer, FunctionalOptimizer):
             raise TypeError("Invalid inner_optimizer: use reptile_opt.func.sgd(...) or adam(...)")
         if engine not in ENGINES:
