@@ -61,6 +61,10 @@ class WrappedOptimizer(Optimizer):
             if result is not None:
                 state_dict = result
         self._load_state(state_dict)
+        # torch.optim's load_state_dict gives the inner optimizer new group dicts and a new state
+        # dict; share those, so schedulers and tools acting on this optimizer still reach them.
+        self.param_groups = self.inner.param_groups
+        self.state = self.inner.state
         for post_hook in self._optimizer_load_state_dict_post_hooks.values():
             post_hook(self)
 

@@ -59,6 +59,7 @@ def test_resume_mid_window_keeps_the_accumulated_gradients(tmp_path):
     opt2 = GradientAccumulation(torch.optim.Adam(second.parameters(), lr=0.1), 4)
     second.load_state_dict(ckpt["model"])
     opt2.load_state_dict(ckpt["opt"])
+    assert opt2.param_groups is opt2.inner.param_groups and opt2.state is opt2.inner.state
     run(second, opt2, data[2:])
     for a, b in zip(straight.parameters(), second.parameters()):
         assert torch.equal(a, b)

@@ -261,6 +261,8 @@ def test_state_dict_round_trip_in_process(tmp_path, meta):
     ckpt = torch.load(path, weights_only=True)
     clone.load_state_dict(ckpt["model"])
     clone_opt.load_state_dict(ckpt["opt"])
+    assert clone_opt.param_groups is clone_opt.inner.param_groups  # still shared after loading
+    assert clone_opt.state is clone_opt.inner.state
     train(model, opt, 5, seed=7)
     train(clone, clone_opt, 5, seed=7)
     for a, b in zip(model.parameters(), clone.parameters()):
