@@ -96,9 +96,10 @@ class BatchedReptile:
         self.engine = engine
         self.chunk_size = chunk_size
         self.randomness = randomness
-        self._names = [n for n, p in model.named_parameters() if p.requires_grad]
-        params = [p for n, p in model.named_parameters() if p.requires_grad]
-        groups = [{"params": params}]
+        trained = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        self._names = [n for n, _ in trained]
+        self._params = [p for _, p in trained]  # θ_meta, in the meta optimizer's order
+        groups = [{"params": self._params}]
         self.meta_optimizer = SGD(groups, lr=meta_lr) if meta_optimizer is None else meta_optimizer(groups)
         if not isinstance(self.meta_optimizer, Optimizer):
             raise TypeError(
@@ -129,7 +130,7 @@ class BatchedReptile:
                 f"Inputs and targets disagree on the number of tasks: {x.shape[0]} != {y.shape[0]}"
             )
         check_no_training_batchnorm(self.model, "BatchedReptile")
-        params = {n: p.detach() for n, p in self.model.named_parameters() if n in self._names}
+        params = {n: p.detach() for n, p in zip(self._names, self._params)}  # frozen ones come from the model
         buffers = dict(self.model.named_buffers())
         if self.engine == "vmap":
             run = vmap(self._trajectory, in_dims=(None, None, 0, 0), chunk_size=self.chunk_size,
@@ -144,7 +145,7 @@ class BatchedReptile:
         explored, losses = self.explore(batch)
         with torch.no_grad():
             mean = [explored[n].mean(dim=0) for n in self._names]
-            apply_meta_step(self.meta_optimizer, [self.meta_optimizer.param_groups[0]["params"]], [mean])
+            apply_meta_step(self.meta_optimizer, [self._params], [mean])
         self.meta_step_count += 1
         return losses.mean().detach()
 
