@@ -151,7 +151,7 @@ def _rotation(yaw: float, pitch: float, roll: float) -> Tensor:
     return r_yaw @ r_pitch @ r_roll @ flip
 
 
-def _textures(scene: Scene, surface: Tensor, a: Tensor, b: Tensor, g: torch.Generator) -> Tensor:
+def _textures(scene: Scene, surface: Tensor, a: Tensor, b: Tensor) -> Tensor:
     """Per-pixel colour [3, N] from each pixel's surface id and in-face coordinates (a, b)."""
     period = scene.period.index_select(0, surface)
     kind = scene.pattern.index_select(0, surface)
@@ -176,8 +176,11 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
     fx = fy = (w / 2) / math.tan(fov / 2)
     cx, cy = (w - 1) / 2, (h - 1) / 2
     margin = torch.tensor([0.3, 0.0, 0.3])
-    eye = margin + torch.rand(3, generator=g) * (scene.size - 2 * margin)
-    eye[1] = float(_uniform(g, 1.0, min(1.8, float(scene.size[1]) - 0.3)))
+    for _ in range(20):  # a camera position outside the furniture (and 0.2 m clear of it)
+        eye = margin + torch.rand(3, generator=g) * (scene.size - 2 * margin)
+        eye[1] = float(_uniform(g, 1.0, min(1.8, float(scene.size[1]) - 0.3)))
+        if not ((eye > scene.box_lo - 0.2) & (eye < scene.box_hi + 0.2)).all(dim=1).any():
+            break
     to_centre = scene.size / 2 - eye  # look roughly into the room, not at the nearest wall
     yaw = math.atan2(float(to_centre[0]), float(to_centre[2])) + math.radians(float(_uniform(g, -70, 70)))
     rot = _rotation(yaw,
@@ -219,7 +222,7 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
     x, y, z = (eye_c + t * d).unbind(0)  # hit points; in-face coordinates (a, b) follow
     a = torch.where(normal_axis == 0, z, x)
     b = torch.where(normal_axis == 1, z, y)
-    albedo = _textures(scene, surface, a, b, g)
+    albedo = _textures(scene, surface, a, b)
 
     if len(scene.paintings):  # flat paintings on the walls: texture, not geometry
         face, ca, cb, half_w, half_h, grey = scene.paintings.T[:, :, None]  # each [P, 1]

@@ -116,7 +116,6 @@ class BatchedReptile:
             return self.loss_fn(functional_call(self.model, (p, buffers), (x,)), y)
 
         state = self.inner_optimizer.init(params)
-        loss = x.new_zeros(())
         for _ in range(self.inner_steps):
             grads, loss = grad_and_value(task_loss)(params)
             params, state = self.inner_optimizer.update(grads, state, params)
