@@ -127,17 +127,39 @@ def _min3(values: Tensor) -> tuple[Tensor, Tensor]:
     return torch.minimum(m01, v2), index
 
 
-def _in_frustum(lo: Tensor, hi: Tensor, eye: Tensor, rot: Tensor, fx: float, fy: float, cx: float, cy: float,
-                h: int, w: int) -> Tensor:
-    """[B] bool: boxes not wholly outside one plane of the view frustum (a conservative cull)."""
+def _max3(values: Tensor) -> tuple[Tensor, Tensor]:
+    """Maximum over the leading axis of a [3, ...] tensor, and its index, by elementwise ops."""
+    value, index = _min3(-values)
+    return -value, index
+
+
+def _screen_rectangles(lo: Tensor, hi: Tensor, eye: Tensor, rot: Tensor, fx: float, fy: float, cx: float,
+                       cy: float, h: int, w: int) -> list[tuple[int, tuple[int, int, int, int]]]:
+    """(box, (v0, v1, u0, u1)) for each box that may be seen: the pixels its projection covers.
+
+    Boxes wholly outside one plane of the view frustum are culled; a box reaching behind the
+    camera gets the whole image, since its projection is unbounded.
+    """
     if not len(lo):
-        return torch.zeros(0, dtype=torch.bool)
+        return []
     pick = torch.tensor([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=torch.bool)
     corners = torch.where(pick, hi[:, None], lo[:, None])  # [B, 8, 3]
     x, y, z = ((corners - eye) @ rot).unbind(-1)  # camera frame
     planes = torch.stack([fx * x + (cx + 0.5) * z, (w - 0.5 - cx) * z - fx * x,  # u in [-0.5, w - 0.5]
                           fy * y + (cy + 0.5) * z, (h - 0.5 - cy) * z - fy * y, z - 1e-4])  # [5, B, 8]
-    return ~(planes < 0).all(dim=2).any(dim=0)
+    seen = ~(planes < 0).all(dim=2).any(dim=0)
+    z_safe = z.clamp(min=1e-6)
+    u, v = fx * x / z_safe + cx, fy * y / z_safe + cy
+    rectangles = []
+    for box in seen.nonzero()[:, 0].tolist():
+        if bool((z[box] <= 1e-4).any()):
+            rectangles.append((box, (0, h, 0, w)))
+            continue
+        u0, u1 = max(0, math.floor(float(u[box].min()))), min(w, math.ceil(float(u[box].max())) + 1)
+        v0, v1 = max(0, math.floor(float(v[box].min()))), min(h, math.ceil(float(v[box].max())) + 1)
+        if u0 < u1 and v0 < v1:
+            rectangles.append((box, (v0, v1, u0, u1)))
+    return rectangles
 
 
 def _rotation(yaw: float, pitch: float, roll: float) -> Tensor:
@@ -202,22 +224,25 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
     surface = axis * 2 + positive.long()  # faces: x−, x+, y−, y+, z−, z+
     normal_axis, normal_sign = axis, torch.where(positive, -1.0, 1.0)
 
-    seen = _in_frustum(scene.box_lo, scene.box_hi, eye, rot, fx, fy, cx, cy, h, w)
-    if bool(seen.any()):  # furniture: slab test against the boxes in view, all at once
-        box_ids = seen.nonzero()[:, 0]
-        t1 = (scene.box_lo[box_ids] - eye).T[:, :, None] * inv[:, None]  # [3, B, N]
-        t2 = (scene.box_hi[box_ids] - eye).T[:, :, None] * inv[:, None]
+    # Furniture: a slab test per box, over the pixels of its screen-space bounding rectangle.
+    grid = (3, h, w)
+    d_img, inv_img = d.view(grid), inv.view(grid)
+    t_img, surface_img = t.view(h, w), surface.view(h, w)
+    axis_img, sign_img = normal_axis.view(h, w), normal_sign.view(h, w)
+    for box, (v0, v1, u0, u1) in _screen_rectangles(scene.box_lo, scene.box_hi, eye, rot, fx, fy, cx, cy, h, w):
+        inv_blk = inv_img[:, v0:v1, u0:u1]
+        t1 = (scene.box_lo[box] - eye)[:, None, None] * inv_blk
+        t2 = (scene.box_hi[box] - eye)[:, None, None] * inv_blk
         t_enter, t_exit = torch.minimum(t1, t2), torch.maximum(t1, t2)
-        t_near = torch.maximum(torch.maximum(t_enter[0], t_enter[1]), t_enter[2])  # [B, N]
         t_far = torch.minimum(torch.minimum(t_exit[0], t_exit[1]), t_exit[2])
-        t_box = torch.where((t_far >= t_near) & (t_near > 1e-4), t_near, float("inf"))
-        best, box = t_box.min(dim=0)
-        closer = best < t
-        t = torch.where(closer, best, t)
-        surface = torch.where(closer, 6 + box_ids.index_select(0, box), surface)
-        _, box_axis = _min3(-t_enter.gather(1, box.expand(3, 1, -1))[:, 0])  # the axis entered last
-        normal_axis = torch.where(closer, box_axis, normal_axis)
-        normal_sign = torch.where(closer, -torch.sign(d.gather(0, box_axis[None])[0]), normal_sign)
+        t_near, entry_axis = _max3(t_enter)  # the axis entered last is the face hit
+        t_blk = t_img[v0:v1, u0:u1]
+        hit = (t_far >= t_near) & (t_near > 1e-4) & (t_near < t_blk)
+        t_img[v0:v1, u0:u1] = torch.where(hit, t_near, t_blk)
+        surface_img[v0:v1, u0:u1] = torch.where(hit, 6 + box, surface_img[v0:v1, u0:u1])
+        axis_img[v0:v1, u0:u1] = torch.where(hit, entry_axis, axis_img[v0:v1, u0:u1])
+        facing = -torch.sign(d_img[:, v0:v1, u0:u1].gather(0, entry_axis[None])[0])
+        sign_img[v0:v1, u0:u1] = torch.where(hit, facing, sign_img[v0:v1, u0:u1])
 
     x, y, z = (eye_c + t * d).unbind(0)  # hit points; in-face coordinates (a, b) follow
     a = torch.where(normal_axis == 0, z, x)
