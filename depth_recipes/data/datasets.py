@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import csv
+import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +32,12 @@ HYPERSIM_FOCAL, HYPERSIM_WIDTH = 886.81, 1024
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> Tensor:
     return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def field_of_view_intrinsics(h: int, w: int, horizontal_fov_deg: float) -> Tensor:
+    """A centred pinhole camera with square pixels and the given horizontal field of view."""
+    f = (w / 2) / math.tan(math.radians(horizontal_fov_deg) / 2)
+    return intrinsics_matrix(f, f, (w - 1) / 2, (h - 1) / 2)
 
 
 def require_root(root: str | os.PathLike | None, dataset: str) -> Path:
@@ -122,8 +129,8 @@ class FolderDataset(DepthDataset):
         h, w = image.shape[-2:]
         if depth.shape[-2:] != (h, w):
             raise DatasetFileError(f"Depth map {depth_path} is {tuple(depth.shape[-2:])}, image is {(h, w)}")
-        fx, fy, cx, cy = self.intrinsics or (w / (2 * np.tan(np.pi / 6)),) * 2 + ((w - 1) / 2, (h - 1) / 2)
-        return {"image": image, "depth": depth, "intrinsics": intrinsics_matrix(fx, fy, cx, cy),
+        intrinsics = intrinsics_matrix(*self.intrinsics) if self.intrinsics else field_of_view_intrinsics(h, w, 60.0)
+        return {"image": image, "depth": depth, "intrinsics": intrinsics,
                 "name": image_path.stem}
 
 

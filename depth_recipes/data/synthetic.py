@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from .datasets import DepthDataset, intrinsics_matrix
+from .datasets import DepthDataset, field_of_view_intrinsics
 
 __all__ = ["Preset", "PRESETS", "SyntheticDataset", "render_view", "make_scene"]
 
@@ -194,9 +194,8 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
     y down, z forward; world y up) of one view of ``scene``."""
     g = _generator("view", name, seed, environment, view)
     h, w = size
-    fov = math.radians(float(_uniform(g, *preset.fov_deg)))
-    fx = fy = (w / 2) / math.tan(fov / 2)
-    cx, cy = (w - 1) / 2, (h - 1) / 2
+    intrinsics = field_of_view_intrinsics(h, w, float(_uniform(g, *preset.fov_deg)))
+    fx, fy, cx, cy = (float(intrinsics[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
     margin = torch.tensor([0.3, 0.0, 0.3])
     for _ in range(20):  # a camera position outside the furniture (and 0.2 m clear of it)
         eye = margin + torch.rand(3, generator=g) * (scene.size - 2 * margin)
@@ -278,8 +277,8 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
         valid &= depth <= 8.0
     pose = torch.eye(4)
     pose[:3, :3], pose[:3, 3] = rot, eye
-    return {"image": image, "depth": depth, "valid": valid, "intrinsics": intrinsics_matrix(fx, fy, cx, cy),
-            "pose": pose, "name": f"{name}/env{environment:04d}/view{view:04d}"}
+    return {"image": image, "depth": depth, "valid": valid, "intrinsics": intrinsics, "pose": pose,
+            "name": f"{name}/env{environment:04d}/view{view:04d}"}
 
 
 class SyntheticDataset(DepthDataset):
