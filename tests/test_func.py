@@ -104,6 +104,20 @@ def test_meta_update_is_the_interpolation_toward_the_mean_trajectory(k, steps, m
         torch.testing.assert_close(p.detach(), s + meta_lr * (mean - s), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("engine", ["vmap", "serial"])
+def test_chunks_give_the_same_meta_step(engine):
+    batch = task_batch(5, 3, 0, torch.float64)
+    results = []
+    for chunk in (None, 2, 5, 9):
+        model = mlp(3, dtype=torch.float64)
+        loss = BatchedReptile(model, mse, 2, sgd(0.1), 0.7, engine=engine, chunk_size=chunk).step(batch)
+        results.append(([p.detach() for p in model.parameters()], loss))
+    for params, loss in results[1:]:
+        torch.testing.assert_close(loss, results[0][1], rtol=1e-12, atol=1e-12)
+        for a, b in zip(params, results[0][0]):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
 def test_one_task_equals_reptile_optimizer():
     x, y = task_batch(1, 4, 0)
     model = mlp(4)

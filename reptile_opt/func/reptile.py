@@ -7,8 +7,8 @@ the model's parameters); the meta optimizer then takes a step with the pseudo-gr
     θ_meta ← θ_meta + β (mean_k θᴸ_k − θ_meta).
 
 This is the original Reptile's batched version. It holds K × parameters of memory for the
-trajectories (``chunk_size`` bounds that); ``ReptileOptimizer`` instead runs one trajectory on
-the mean loss over the K tasks, in the memory of ordinary training.
+trajectories (``chunk_size`` bounds that to chunk_size × parameters); ``ReptileOptimizer``
+instead runs one trajectory on the mean loss over the K tasks, in the memory of ordinary training.
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ class BatchedReptile:
             ``ReptileOptimizer``.
         engine: ``"vmap"`` (vectorised over tasks) or ``"serial"`` (a Python loop; the
             reference the vmap engine is tested against).
-        chunk_size: tasks per vectorised chunk (vmap engine); bounds memory.
+        chunk_size: tasks explored at a time by ``step``: memory for chunk_size trajectories
+            instead of K.
         randomness: vmap's randomness for dropout and the like: ``"error"``, ``"different"``
             (independent per task) or ``"same"``.
     """
@@ -132,21 +133,32 @@ class BatchedReptile:
         params = {n: p.detach() for n, p in zip(self._names, self._params)}  # frozen ones come from the model
         buffers = dict(self.model.named_buffers())
         if self.engine == "vmap":
-            run = vmap(self._trajectory, in_dims=(None, None, 0, 0), chunk_size=self.chunk_size,
-                       randomness=self.randomness)
+            run = vmap(self._trajectory, in_dims=(None, None, 0, 0), randomness=self.randomness)
             return run(params, buffers, x, y)
         results = [self._trajectory(params, buffers, x[k], y[k]) for k in range(x.shape[0])]
         stacked = {n: torch.stack([r[0][n] for r in results]) for n in params}
         return stacked, torch.stack([r[1] for r in results])
 
     def step(self, batch: tuple[Tensor, Tensor]) -> Tensor:
-        """One meta-iteration over ``batch = (x, y)`` shaped [K, n, ...]; returns the mean last inner loss."""
-        explored, losses = self.explore(batch)
+        """One meta-iteration over ``batch = (x, y)`` shaped [K, n, ...]; returns the mean last inner loss.
+
+        Tasks are explored ``chunk_size`` at a time and their θᴸ summed as they come, so at most
+        ``chunk_size`` trajectories are held at once.
+        """
+        x, y = batch
+        tasks = x.shape[0]
+        chunk = self.chunk_size or tasks
+        total: list[Tensor] = []
+        losses = []
+        for start in range(0, tasks, chunk):
+            explored, loss = self.explore((x[start : start + chunk], y[start : start + chunk]))
+            partial = [explored[n].sum(dim=0) for n in self._names]
+            total = partial if not total else [t + p for t, p in zip(total, partial)]
+            losses.append(loss)
         with torch.no_grad():
-            mean = [explored[n].mean(dim=0) for n in self._names]
-            apply_meta_step(self.meta_optimizer, [self._params], [mean])
+            apply_meta_step(self.meta_optimizer, [self._params], [[t / tasks for t in total]])
         self.meta_step_count += 1
-        return losses.mean().detach()
+        return torch.cat(losses).mean().detach()
 
     def state_dict(self) -> dict[str, Any]:
         return {"meta_optimizer": self.meta_optimizer.state_dict(), "meta_step_count": self.meta_step_count}
