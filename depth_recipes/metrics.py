@@ -69,6 +69,7 @@ def _per_image(pred: Tensor, gt: Tensor, mask: Tensor) -> dict[str, Tensor]:
         "delta1": (ratio < 1.25).double().mean(),
         "delta2": (ratio < 1.25**2).double().mean(),
         "delta3": (ratio < 1.25**3).double().mean(),
+        "mean_sq_error": (diff**2).mean(),  # for the pooled error variance
     }
 
 
@@ -117,8 +118,9 @@ class DepthEvaluator:
     """Accumulates metrics over a dataset.
 
     ``pooling="image"`` averages per-image metrics (the paper's code); ``"pixel"`` weights each
-    image by its valid pixels. ``compute()`` also reports each metric's variance across images
-    (``"<name>_var"``, the error variance the supplement quotes) and ``"images"``.
+    image by its valid pixels. ``compute()`` also reports ``"error_var"``, the variance of the
+    absolute error |pred − gt| over all valid pixels of all images (the error variance the
+    supplement quotes), and ``"images"``.
     """
 
     def __init__(self, *, cap: float = 10.0, median_scale: bool = False, crop: Crop = None,
@@ -150,6 +152,8 @@ class DepthEvaluator:
             else:
                 mean = sum(w * v for w, v in zip(weights, values)) / total
             out[name] = mean
-            avg = sum(values) / len(values)
-            out[f"{name}_var"] = sum((v - avg) ** 2 for v in values) / len(values)
+        pixels = sum(self.counts)
+        mean_abs = sum(n * r["mae"] for n, r in zip(self.counts, self.images)) / pixels
+        mean_sq = sum(n * r["mean_sq_error"] for n, r in zip(self.counts, self.images)) / pixels
+        out["error_var"] = max(mean_sq - mean_abs**2, 0.0)
         return out

@@ -89,6 +89,19 @@ def test_eigen_crop_and_evaluator_pooling_and_variance():
         e.update(b + 1, b_gt)
     assert ev.compute()["mae"] == pytest.approx(0.5)
     assert px.compute()["mae"] == pytest.approx(1.0 * 2 / 6)
-    assert ev.compute()["mae_var"] == pytest.approx(0.25)
+    # absolute errors over all valid pixels: four 0s and two 1s -> variance 2/6 - (2/6)²
+    assert ev.compute()["error_var"] == pytest.approx(2 / 6 - (2 / 6) ** 2)
+    assert px.compute()["error_var"] == ev.compute()["error_var"]
     with pytest.raises(ValueError, match="no image with valid ground truth"):
         DepthEvaluator().compute()
+
+
+@given(seed=st.integers(0, 10_000))
+def test_error_variance_is_the_variance_of_absolute_errors_over_all_pixels(seed):
+    gt, pred = depth_maps(seed), depth_maps(seed + 11)
+    gt[0, 0, :2] = 0.0  # invalid pixels stay out
+    ev = DepthEvaluator()
+    ev.update(pred, gt)
+    valid = gt > 1e-3
+    errors = (pred - gt).abs()[valid]
+    assert ev.compute()["error_var"] == pytest.approx(errors.var(unbiased=False).item(), rel=1e-9, abs=1e-12)
