@@ -317,3 +317,39 @@ def test_resume_in_a_fresh_process_mid_iteration_is_bit_exact(tmp_path):
         assert torch.equal(value, resumed["model"][key]), key
     for a, b in zip(straight["opt"]["meta_params"][0], resumed["opt"]["meta_params"][0]):
         assert torch.equal(a, b)
+
+
+def test_closure_based_inner_optimizer_lbfgs():
+    model = small_model()
+    x, y = torch.randn(5, 3), torch.randn(5, 1)
+    opt = ReptileOptimizer(torch.optim.LBFGS(model.parameters(), lr=0.5, max_iter=3), 2, 1.0)
+    reference = small_model()
+    plain = torch.optim.LBFGS(reference.parameters(), lr=0.5, max_iter=3)
+
+    def closure_for(net, optimizer):
+        def closure():
+            optimizer.zero_grad()
+            loss = torch.nn.functional.mse_loss(net(x), y)
+            loss.backward()
+            return loss
+        return closure
+
+    for _ in range(4):
+        loss = opt.step(closure_for(model, opt))
+        plain.step(closure_for(reference, plain))
+        assert torch.isfinite(loss)
+    assert opt.meta_step_count == 2
+    for a, b in zip(model.parameters(), reference.parameters()):  # β = 1: LBFGS's own trajectory
+        assert torch.equal(a, b)
+
+
+def test_mixed_dtypes_in_one_group():
+    params = clone_params([torch.randn(3), torch.randn(2).bfloat16(), torch.randn(2).double()])
+    targets = targets_for(params)
+    start = [p.detach().clone() for p in params]
+    explored, _ = run_plain(params, targets, "sgd", 0.1, 2)
+    opt = ReptileOptimizer(torch.optim.SGD(params, lr=0.1), 2, 0.5)
+    for _ in range(2):
+        inner_step(opt, params, targets)
+    for p, s, e in zip(params, start, explored):
+        assert torch.equal(p.detach(), torch.lerp(s, e, 0.5))
