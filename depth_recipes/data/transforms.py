@@ -69,11 +69,15 @@ class CenterCrop:
         self.size = tuple(size)
 
     def __call__(self, item: Item) -> Item:
+        h, w, ch, cw = self._fit(item)
+        return _crop(item, (h - ch) // 2, (w - cw) // 2, ch, cw)
+
+    def _fit(self, item: Item) -> tuple[int, int, int, int]:
         h, w = item["image"].shape[-2:]
         ch, cw = self.size
         if ch > h or cw > w:
             raise ValueError(f"Crop {self.size} is larger than the image {(h, w)}")
-        return _crop(item, (h - ch) // 2, (w - cw) // 2, ch, cw)
+        return h, w, ch, cw
 
 
 class RandomCrop(CenterCrop):
@@ -82,10 +86,7 @@ class RandomCrop(CenterCrop):
         self.generator = generator
 
     def __call__(self, item: Item) -> Item:
-        h, w = item["image"].shape[-2:]
-        ch, cw = self.size
-        if ch > h or cw > w:
-            raise ValueError(f"Crop {self.size} is larger than the image {(h, w)}")
+        h, w, ch, cw = self._fit(item)
         top = int(torch.randint(0, h - ch + 1, (), generator=self.generator))
         left = int(torch.randint(0, w - cw + 1, (), generator=self.generator))
         return _crop(item, top, left, ch, cw)
