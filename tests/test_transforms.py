@@ -68,3 +68,11 @@ def test_random_transforms_are_reproducible_and_shape_preserving():
         assert torch.equal(a[key], b[key])
     assert a["image"].min() >= 0 and a["image"].max() <= 1
     assert CenterCrop((6, 6))(item())["image"].shape == (3, 6, 6)
+
+
+def test_crops_larger_than_the_image_are_refused():
+    import pytest
+
+    for crop in (CenterCrop((9, 6)), RandomCrop((8, 11))):
+        with pytest.raises(ValueError, match="larger than the image"):
+            crop(item(8, 10))
