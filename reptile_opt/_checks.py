@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["check_count", "check_rate"]
+__all__ = ["check_choice", "check_count", "check_rate"]
 
 
 def check_count(name: str, value: object) -> int:
@@ -19,3 +19,9 @@ def check_rate(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0.0:
         raise ValueError(f"Invalid {name}: {value}")
     return float(value)
+
+
+def check_choice(name: str, value: object, choices: tuple) -> None:
+    """One of ``choices``: ValueError naming them otherwise."""
+    if value not in choices:
+        raise ValueError(f"Invalid {name}: {value!r} (expected one of {choices})")

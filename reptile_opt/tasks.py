@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator
 from typing import Generic, TypeVar
 
-from ._checks import check_count
+from ._checks import check_choice, check_count
 
 __all__ = ["FineGrainedTasks"]
 
@@ -48,8 +48,7 @@ class FineGrainedTasks(Generic[Batch]):
         drop_last: bool = True,
     ) -> None:
         check_count("inner_steps", inner_steps)
-        if mode not in MODES:
-            raise ValueError(f"Invalid mode: {mode!r} (expected one of {MODES})")
+        check_choice("mode", mode, MODES)
         if augment is not None and not callable(augment):
             raise TypeError(f"Invalid augment: {augment!r} is not callable")
         self.iterable = iterable

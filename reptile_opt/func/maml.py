@@ -13,7 +13,7 @@ from collections.abc import Callable
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
-from .._checks import check_count, check_rate
+from .._checks import check_choice, check_count, check_rate
 from .reptile import RANDOMNESS, check_no_training_batchnorm
 
 __all__ = ["MAML"]
@@ -41,8 +41,7 @@ class MAML:
             raise TypeError(f"Invalid model: expected an nn.Module, got {type(model).__name__}")
         check_count("inner_steps", inner_steps)
         check_rate("inner_lr", inner_lr)
-        if randomness not in RANDOMNESS:
-            raise ValueError(f"Invalid randomness: {randomness!r} (expected one of {RANDOMNESS})")
+        check_choice("randomness", randomness, RANDOMNESS)
         self.model = model
         self.loss_fn = loss_fn
         self.inner_steps = inner_steps

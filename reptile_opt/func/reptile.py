@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad_and_value, vmap
 from torch.optim import SGD, Optimizer
 
-from .._checks import check_count, check_rate
+from .._checks import check_choice, check_count, check_rate
 from ..reptile import apply_meta_step
 from .optimizers import FunctionalOptimizer, sgd
 
@@ -83,12 +83,10 @@ class BatchedReptile:
         check_rate("meta_lr", meta_lr)
         if inner_optimizer is not None and not isinstance(inner_optimizer, FunctionalOptimizer):
             raise TypeError("Invalid inner_optimizer: use reptile_opt.func.sgd(...) or adam(...)")
-        if engine not in ENGINES:
-            raise ValueError(f"Invalid engine: {engine!r} (expected one of {ENGINES})")
+        check_choice("engine", engine, ENGINES)
         if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
             raise ValueError(f"Invalid chunk_size: {chunk_size}")
-        if randomness not in RANDOMNESS:
-            raise ValueError(f"Invalid randomness: {randomness!r} (expected one of {RANDOMNESS})")
+        check_choice("randomness", randomness, RANDOMNESS)
 
         self.model = model
         self.loss_fn = loss_fn
