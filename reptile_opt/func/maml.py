@@ -50,13 +50,13 @@ class MAML:
         self.chunk_size = chunk_size
         self.randomness = randomness
 
-    def _loss(self, params: dict[str, Tensor], x: Tensor, y: Tensor) -> Tensor:
-        buffers = dict(self.model.named_buffers())
+    def _loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], x: Tensor, y: Tensor) -> Tensor:
         return self.loss_fn(functional_call(self.model, (params, buffers), (x,)), y)
 
-    def _adapt(self, params: dict[str, Tensor], xs: Tensor, ys: Tensor, steps: int) -> dict[str, Tensor]:
+    def _adapt(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
+               steps: int) -> dict[str, Tensor]:
         for _ in range(steps):
-            grads = grad(self._loss)(params, xs, ys)
+            grads = grad(self._loss)(params, buffers, xs, ys)
             if self.first_order:
                 grads = {k: g.detach() for k, g in grads.items()}
             params = {k: p - self.inner_lr * grads[k] for k, p in params.items()}
@@ -73,15 +73,17 @@ class MAML:
             pred = torch.func.functional_call(model, adapted, (xq,))
         """
         params = self.params() if params is None else params
-        return self._adapt(params, *support, self.inner_steps if steps is None else steps)
+        buffers = dict(self.model.named_buffers())
+        return self._adapt(params, buffers, *support, self.inner_steps if steps is None else steps)
 
     def meta_loss(self, params: dict[str, Tensor], support: tuple[Tensor, Tensor],
                   query: tuple[Tensor, Tensor]) -> Tensor:
         """Mean query loss after adaptation, differentiable with respect to ``params``."""
         check_no_training_batchnorm(self.model, "MAML")
+        buffers = dict(self.model.named_buffers())  # looked up once, not at every inner step
 
         def task(p, xs, ys, xq, yq):
-            return self._loss(self._adapt(p, xs, ys, self.inner_steps), xq, yq)
+            return self._loss(self._adapt(p, buffers, xs, ys, self.inner_steps), buffers, xq, yq)
 
         per_task = vmap(task, in_dims=(None, 0, 0, 0, 0), chunk_size=self.chunk_size,
                         randomness=self.randomness)
