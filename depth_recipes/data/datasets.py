@@ -34,6 +34,11 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> Tensor:
     return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def distdepth_intrinsics(h: int, w: int) -> Tensor:
+    """SimSIN's and VA's normalised intrinsics, fx = fy = cx = cy = 0.5, scaled to the image."""
+    return intrinsics_matrix(0.5 * w, 0.5 * h, 0.5 * w, 0.5 * h)
+
+
 def field_of_view_intrinsics(h: int, w: int, horizontal_fov_deg: float) -> Tensor:
     """A centred pinhole camera with square pixels and the given horizontal field of view."""
     f = (w / 2) / math.tan(math.radians(horizontal_fov_deg) / 2)
@@ -163,7 +168,7 @@ class SimSINDataset(DepthDataset):
         image, depth = read_rgb(image_path), read_npy_depth(depth_path)
         h, w = image.shape[-2:]
         return {"image": image, "depth": depth, "name": name,
-                "intrinsics": intrinsics_matrix(0.5 * w, 0.5 * h, 0.5 * w, 0.5 * h)}
+                "intrinsics": distdepth_intrinsics(h, w)}
 
 
 class VADataset(DepthDataset):
@@ -200,7 +205,7 @@ class VADataset(DepthDataset):
         if depth.shape[-2:] != (h, w):
             raise DatasetFileError(f"VA depth {depth_path} is {tuple(depth.shape[-2:])}, image is {(h, w)}")
         return {"image": image, "depth": depth, "name": name,
-                "intrinsics": intrinsics_matrix(0.5 * w, 0.5 * h, 0.5 * w, 0.5 * h)}
+                "intrinsics": distdepth_intrinsics(h, w)}
 
 
 class HypersimDataset(DepthDataset):
