@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["DepthNet", "disp_to_depth", "DECODER_CHANNELS"]
+__all__ = ["DepthNet", "disp_to_depth", "depth_to_disp", "DECODER_CHANNELS"]
 
 DECODER_CHANNELS = (256, 128, 64, 32, 16)
 
@@ -28,6 +28,12 @@ def disp_to_depth(disp: Tensor, min_depth: float, max_depth: float) -> Tensor:
     """Monodepth2's mapping of a sigmoid output to depth: 1 / (1/max + (1/min − 1/max)·disp)."""
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     return 1.0 / (min_disp + (max_disp - min_disp) * disp)
+
+
+def depth_to_disp(depth: float, min_depth: float, max_depth: float) -> float:
+    """The sigmoid output that :func:`disp_to_depth` maps to ``depth`` (its inverse)."""
+    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+    return (1.0 / depth - min_disp) / (max_disp - min_disp)
 
 
 class ConvELU(nn.Sequential):
@@ -81,21 +87,34 @@ class DepthNet(nn.Module):
         pretrained_path: a local weights file (a state_dict saved by ``torch.save`` or a
             ``.safetensors`` file of the full timm model) loaded into the encoder through timm.
         min_depth, max_depth: the output range, in metres.
+        init_depth: the depth (metres) the untrained network predicts everywhere: the head's
+            bias is set so that sigmoid(bias) maps to it (its weights keep their random init).
+            ``None`` keeps PyTorch's init, whose sigmoid(0) maps to ≈ 2·min_depth — far from
+            most scenes, so a short budget goes into learning the global offset first.
+        layer_scale_init: the initial layer-scale γ of encoders that have one (timm's
+            ``ls_init_value``; ConvNeXts). timm's 1e-6 starts every residual block switched off,
+            which plain-SGD inner steps barely grow; ``None`` keeps timm's default. Encoders
+            without layer scale reject it.
     """
 
     def __init__(self, encoder: str = "resnet50", *, pretrained: bool = False,
                  pretrained_path: str | os.PathLike | None = None, min_depth: float = 0.1,
-                 max_depth: float = 10.0) -> None:
+                 max_depth: float = 10.0, init_depth: float | None = None,
+                 layer_scale_init: float | None = None) -> None:
         import timm
 
         super().__init__()
         if not 0 < min_depth < max_depth:
             raise ValueError(f"Invalid depth range: min_depth={min_depth}, max_depth={max_depth}")
+        if init_depth is not None and not min_depth < init_depth < max_depth:
+            raise ValueError(f"Invalid init_depth: {init_depth} (must lie in ({min_depth}, {max_depth}))")
+        if layer_scale_init is not None and not 0 < layer_scale_init < float("inf"):
+            raise ValueError(f"Invalid layer_scale_init: {layer_scale_init}")
         if not timm.is_model(encoder.split(".")[0]):  # "resnet50.a1_in1k": architecture.tag
             close = difflib.get_close_matches(encoder, timm.list_models(), n=5)
             raise ValueError(f"Unknown encoder {encoder!r}; close timm names: {close} "
                              "(timm.list_models() lists all)")
-        kwargs = {}
+        kwargs = {} if layer_scale_init is None else {"ls_init_value": layer_scale_init}
         if pretrained_path is not None:
             path = Path(pretrained_path)
             if not path.is_file():
@@ -104,12 +123,19 @@ class DepthNet(nn.Module):
         try:
             self.encoder = timm.create_model(encoder, features_only=True,
                                              pretrained=pretrained or pretrained_path is not None, **kwargs)
+        except TypeError as error:
+            if layer_scale_init is None:
+                raise
+            raise ValueError(f"Invalid layer_scale_init for {encoder!r}: it has no layer scale ({error})") from None
         except Exception as error:  # a truncated, foreign or mismatched weights file
             if pretrained_path is None:
                 raise
             raise ValueError(f"Could not load encoder weights from {pretrained_path}: {error}") from error
         info = self.encoder.feature_info
         self.decoder = DepthDecoder(info.channels(), info.reduction())
+        if init_depth is not None:
+            disp = depth_to_disp(init_depth, min_depth, max_depth)
+            nn.init.constant_(self.decoder.head.bias, math.log(disp / (1 - disp)))
         config = timm.data.resolve_data_config({}, model=self.encoder)
         self.register_buffer("mean", torch.tensor(config["mean"]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(config["std"]).view(1, 3, 1, 1), persistent=False)

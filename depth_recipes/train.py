@@ -153,13 +153,24 @@ def create_test_dataset(config: RecipeConfig, name: str) -> Dataset:
     from .data import create_dataset
 
     # Real test sets keep their native resolution: the prediction is resized to the ground truth.
-    return _limit(create_dataset(name, "test", **_dataset_kwargs(config, name)), config.data.test_limit)
+    split = config.data.test_split
+    return _limit(create_dataset(name, split, **_dataset_kwargs(config, name)), config.data.test_limit)
 
 
-def build_model(config: RecipeConfig) -> DepthNet:
+def median_depth(dataset: Dataset, samples: int = 256) -> float:
+    """The median valid depth over ``samples`` images of a fixed permutation (no global RNG)."""
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:samples]
+    depths = [dataset[i]["depth"][dataset[i]["valid"]] for i in order.tolist()]
+    return float(torch.cat(depths).median())
+
+
+def build_model(config: RecipeConfig, init_depth: float | None = None) -> DepthNet:
+    """The run's DepthNet; ``init_depth`` (metres) overrides ``model.init_depth``."""
+    init_depth = config.model.init_depth if init_depth is None else init_depth
     return DepthNet(config.model.encoder, pretrained=config.model.pretrained,
                     pretrained_path=config.model.pretrained_path, min_depth=config.model.min_depth,
-                    max_depth=config.model.max_depth)
+                    max_depth=config.model.max_depth, init_depth=init_depth,
+                    layer_scale_init=config.model.layer_scale_init)
 
 
 class EpochOrder(Sampler[int]):
@@ -279,7 +290,13 @@ class Trainer:
         if self.rank == 0 and not self.run.config.is_file():
             atomic_write(self.run.config, lambda p: p.write_text(config_to_yaml(self.config)))
         seed_everything(self.config.seed, self.config.deterministic)
-        model = build_model(self.config).to(self.device)
+        train_data = create_train_dataset(self.config) if checkpoint is None or \
+            checkpoint["progress"]["stage"] < len(self.stages) else None
+        init_depth = self.config.model.init_depth
+        if init_depth is None and checkpoint is None:  # a resumed run loads its weights instead
+            init_depth = min(max(median_depth(train_data), self.config.model.min_depth * 1.01),
+                             self.config.model.max_depth * 0.99)
+        model = build_model(self.config, init_depth).to(self.device)
         progress = {"stage": 0, "epoch": 0, "update": 0, "step": 0}
         if checkpoint is not None:
             model.load_state_dict(checkpoint["model"])
@@ -292,7 +309,6 @@ class Trainer:
         elif self.run.metrics.exists() and self.rank == 0:
             self.run.metrics.unlink()  # rows of a run killed before its first checkpoint
         self._open_tensorboard()
-        train_data = create_train_dataset(self.config) if progress["stage"] < len(self.stages) else None
         for index in range(progress["stage"], len(self.stages)):
             resume = checkpoint if checkpoint is not None and checkpoint["progress"]["stage"] == index else None
             self._run_stage(index, model, train_data, progress if resume else

@@ -68,3 +68,34 @@ def test_losses():
     plane = torch.linspace(1, 2, 8).repeat(1, 1, 8, 1)  # a plane in inverse depth is smooth
     assert second_order_smoothness(1 / plane).item() == pytest.approx(0.0, abs=1e-6)
     assert DepthLoss(0.001)(pred, gt, image=torch.rand(1, 3, 2, 2)).item() >= loss.item()
+
+
+@pytest.mark.parametrize("depth", [0.3, 2.4, 9.5])
+def test_init_depth_is_what_the_untrained_network_predicts(depth):
+    from depth_recipes.models import depth_to_disp
+
+    assert disp_to_depth(torch.tensor(depth_to_disp(depth, 0.1, 10.0)), 0.1, 10.0).item() == pytest.approx(depth)
+    torch.manual_seed(0)
+    net = DepthNet("test_resnet", init_depth=depth)
+    with torch.no_grad():
+        weights = net.decoder.head.weight.clone()
+        net.decoder.head.weight.zero_()  # the bias alone sets the prediction
+        assert net(torch.rand(2, 3, 32, 32)) == pytest.approx(torch.full((2, 1, 32, 32), depth), rel=1e-4)
+    torch.manual_seed(0)
+    assert torch.equal(DepthNet("test_resnet").decoder.head.weight, weights)  # weights keep their init
+
+
+def test_init_depth_and_layer_scale_are_checked():
+    with pytest.raises(ValueError, match="Invalid init_depth: 12"):
+        DepthNet("test_resnet", init_depth=12.0)
+    with pytest.raises(ValueError, match="no layer scale"):
+        DepthNet("test_resnet", layer_scale_init=1.0)
+    with pytest.raises(ValueError, match="Invalid layer_scale_init: 0"):
+        DepthNet("convnext_atto", layer_scale_init=0.0)
+
+
+def test_layer_scale_init_reaches_convnext_blocks():
+    gammas = [p for name, p in DepthNet("convnext_atto", layer_scale_init=0.5).named_parameters() if "gamma" in name]
+    assert gammas and all(torch.all(g == 0.5) for g in gammas)
+    default = [p for name, p in DepthNet("convnext_atto").named_parameters() if "gamma" in name]
+    assert all(torch.all(g == 1e-6) for g in default)  # timm's default: every block switched off

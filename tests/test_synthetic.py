@@ -149,3 +149,15 @@ def test_size_and_counts_are_checked():
                    dict(seed=0.5)):
         with pytest.raises(TypeError, match="expected an int"):
             create_dataset("synthetic/replica", "train", **kwargs)
+
+
+@pytest.mark.parametrize("preset", ["hm3d", "nyu"])
+def test_val_split_renders_other_rooms_than_test(preset):
+    test = create_dataset(f"synthetic/{preset}", "test", size=SIZE, views_per_environment=2)
+    val = create_dataset(f"synthetic/{preset}", "val", size=SIZE, views_per_environment=2)
+    assert len(val) == len(test)
+    assert not torch.equal(val[0]["depth"], test[0]["depth"])
+    assert torch.equal(val[1]["image"], create_dataset(f"synthetic/{preset}", "val", size=SIZE,
+                                                       views_per_environment=2)[1]["image"])  # deterministic
+    with pytest.raises(ValueError, match="Invalid split: 'valid'"):
+        create_dataset(f"synthetic/{preset}", "valid", size=SIZE)

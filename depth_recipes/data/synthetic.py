@@ -37,7 +37,7 @@ from torch import Tensor
 from .datasets import DepthDataset, field_of_view_intrinsics
 from .transforms import check_size
 
-__all__ = ["Preset", "PRESETS", "SyntheticDataset", "render_view", "make_scene"]
+__all__ = ["Preset", "PRESETS", "VAL_SEED_OFFSET", "SyntheticDataset", "render_view", "make_scene"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,7 @@ PRESETS: dict[str, Preset] = {
                   sensor_noise=0.01, holes=True, test_only=True),
 }
 
+VAL_SEED_OFFSET = 1_000_003  # the "val" split: the test environments' indices, other rooms
 PATTERNS = 5  # plain, stripes, checks, wood grain, noise
 
 
@@ -290,7 +291,10 @@ class SyntheticDataset(DepthDataset):
 
     Args:
         preset: one of :data:`PRESETS`.
-        split: ``"train"`` or ``"test"``; their environments never overlap.
+        split: ``"train"``, ``"test"`` or ``"val"``. Train and test environments never overlap;
+            ``"val"`` renders the test partition's environments with another scene seed
+            (:data:`VAL_SEED_OFFSET` added), so its rooms are new draws from the same preset,
+            disjoint from both: pilot runs and hyperparameter choices look at it, never at test.
         environments: total environments (train + test): the scene-variety knob.
         views_per_environment: views rendered per environment.
         size: (H, W) of the renders, two positive ints (one int: a square).
@@ -308,8 +312,8 @@ class SyntheticDataset(DepthDataset):
         super().__init__(transform, cap)
         if preset not in PRESETS:
             raise ValueError(f"Unknown synthetic preset {preset!r}; valid: {sorted(PRESETS)}")
-        if split not in ("train", "test"):
-            raise ValueError(f"Invalid split: {split!r} (expected 'train' or 'test')")
+        if split not in ("train", "test", "val"):
+            raise ValueError(f"Invalid split: {split!r} (expected 'train', 'test' or 'val')")
         config = PRESETS[preset]
         size = check_size("size", size)
         for name, value in (("environments", environments), ("views_per_environment", views_per_environment),
@@ -329,6 +333,8 @@ class SyntheticDataset(DepthDataset):
         n_test = config.environments if config.test_only else max(1, round(config.environments * config.test_fraction))
         n_train = config.environments - n_test
         self.environment_ids = list(range(n_train)) if split == "train" else list(range(n_train, config.environments))
+        if split == "val":
+            seed += VAL_SEED_OFFSET
         self.preset_name, self.preset, self.size, self.seed = preset, config, size, seed
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.samples = [(e, v) for e in self.environment_ids for v in range(config.views_per_environment)]

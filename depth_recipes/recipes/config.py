@@ -38,6 +38,10 @@ class ModelConfig:
     pretrained_path: str | None = None  # local ImageNet weights for the encoder
     min_depth: float = 0.1
     max_depth: float | None = None  # None: the evaluation cap of data.train (20 m Hypersim, else 10 m)
+    # The depth the untrained network predicts (the head's bias); None: the training set's median
+    # valid depth (over at most 256 training images). The paper says nothing; ours.
+    init_depth: float | None = None
+    layer_scale_init: float | None = None  # timm's ls_init_value for ConvNeXts (None: timm's 1e-6)
 
 
 @dataclass
@@ -47,6 +51,7 @@ class DataConfig:
     size: list[int] = field(default_factory=lambda: [256, 256])
     train_limit: int | None = None  # first N items, or all
     test_limit: int | None = None
+    test_split: str = "test"  # "val": the synthetic presets' validation rooms, for pilots
     num_workers: int = 0
     # Loader keyword arguments per dataset name, e.g. {nyuv2: {root: /data/nyu}} or
     # {synthetic/replica: {environments: 6, views_per_environment: 20}}.
@@ -182,6 +187,7 @@ def _check(config: RecipeConfig) -> None:
                "train.schedule": (config.train.schedule, SCHEDULES),
                "pretrain.schedule": (config.pretrain.schedule, SCHEDULES),
                "distributed.mode": (config.distributed.mode, ("synced", "local")),
+               "data.test_split": (config.data.test_split, ("test", "val")),
                "grad_accum.setting": (config.grad_accum.setting, (1, 2))}
     for key, (value, valid) in choices.items():
         if value not in valid:
