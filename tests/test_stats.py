@@ -1,0 +1,78 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from depth_recipes.stats import holm, paired_comparison
+
+scores = st.lists(st.floats(0.05, 5.0), min_size=2, max_size=8)
+
+
+@given(st.lists(st.one_of(st.none(), st.floats(0, 1)), max_size=12))
+def test_holm_never_lowers_a_p_value_and_keeps_their_order(pvalues):
+    adjusted = holm(pvalues)
+    assert [a is None for a in adjusted] == [p is None for p in pvalues]
+    pairs = [(p, a) for p, a in zip(pvalues, adjusted, strict=True) if p is not None]
+    for p, a in pairs:
+        assert p <= a <= 1
+    for p1, a1 in pairs:
+        for p2, a2 in pairs:
+            if p1 < p2:
+                assert a1 <= a2
+
+
+def test_holm_matches_a_hand_computed_example():
+    assert holm([0.01, 0.04, 0.03, None]) == pytest.approx([0.03, 0.06, 0.06, None])
+    with pytest.raises(ValueError, match="Invalid p-value"):
+        holm([1.5])
+
+
+@given(scores, st.data())
+def test_swapping_method_and_baseline_negates_the_difference(a, data):
+    b = data.draw(st.lists(st.floats(0.05, 5.0), min_size=len(a), max_size=len(a)))
+    ab, ba = paired_comparison(a, b), paired_comparison(b, a)
+    assert ab.mean_diff == pytest.approx(-ba.mean_diff)
+    assert ab.ci_low == pytest.approx(-ba.ci_high) and ab.ci_high == pytest.approx(-ba.ci_low)
+    assert ab.ci_low <= ab.mean_diff + 1e-12 and ab.mean_diff <= ab.ci_high + 1e-12
+    if ab.p_t is not None:
+        assert ab.p_t == pytest.approx(ba.p_t)
+
+
+def test_paired_t_test_and_interval_against_scipy():
+    from scipy import stats
+
+    a, b = [0.30, 0.28, 0.33, 0.31, 0.29], [0.33, 0.30, 0.34, 0.35, 0.30]
+    c = paired_comparison(a, b)
+    assert c.p_t == pytest.approx(stats.ttest_rel(a, b).pvalue)
+    assert c.p_wilcoxon == pytest.approx(0.0625)  # 5 pairs, all one sign: the smallest possible
+    diff = np.subtract(a, b)
+    assert c.effect_size == pytest.approx(diff.mean() / diff.std(ddof=1))
+    assert c.excludes_zero() and c.change() == pytest.approx(100 * diff.mean() / np.mean(b))
+    assert paired_comparison(a, b) == c  # seeded: the same interval every time
+
+
+def test_pairs_follow_seed_keys_not_order():
+    c = paired_comparison({3: 1.0, 1: 2.0, 2: 3.0}, {1: 2.5, 2: 3.5, 3: 1.5, 4: 9.0})
+    assert c.n == 3 and c.mean_diff == pytest.approx(-0.5)
+    with pytest.raises(ValueError, match="No seed in common"):
+        paired_comparison({0: 1.0}, {1: 1.0})
+    with pytest.raises(ValueError, match="Unpaired"):
+        paired_comparison([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="finite"):
+        paired_comparison([math.nan, 1.0], [1.0, 1.0])
+
+
+def test_no_spread_gives_no_test_rather_than_p_zero():
+    c = paired_comparison([0.3, 0.4, 0.5], [0.4, 0.5, 0.6])  # every seed exactly 0.1 better
+    assert c.p_t is None and c.p_wilcoxon is None and c.effect_size is None
+    assert c.ci_low == c.ci_high == pytest.approx(-0.1)
+    same = paired_comparison([0.3, 0.3], [0.3, 0.3])
+    assert same.p_t is None and same.mean_diff == 0
+
+
+def test_percentage_metrics_change_in_points():
+    c = paired_comparison([5.2, 5.0], [2.7, 2.9], metric="delta1")
+    assert c.points and c.unit == "pp" and c.change() == pytest.approx(2.3)
+    assert paired_comparison([5.2, 5.0], [2.7, 2.9], metric="abs_rel").change() == pytest.approx(100 * 2.3 / 2.8)
