@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .files import atomic_write_bytes
+
 __all__ = ["ray_norms", "depth_to_distance", "distance_to_depth", "backproject", "write_ply"]
 
 
@@ -81,9 +83,4 @@ def write_ply(path: str | os.PathLike, points: Tensor, colors: Tensor | None = N
         vertices["red"], vertices["green"], vertices["blue"] = rgb.T
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     header.append("end_header")
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(vertices.tobytes())
-    os.replace(tmp, path)
-    return path
+    return atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + vertices.tobytes())

@@ -21,11 +21,9 @@ share an environment.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import os
-import tempfile
 import warnings
 import zlib
 from dataclasses import dataclass, replace
@@ -34,6 +32,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from ..files import atomic_write
 from .datasets import DepthDataset, field_of_view_intrinsics
 from .transforms import check_size
 
@@ -383,14 +382,4 @@ class SyntheticDataset(DepthDataset):
 
 
 def _save_atomically(item: dict, path: Path) -> None:
-    """Write through a temporary file of a unique name (per process and thread), then rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(item, f)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda tmp: torch.save(item, tmp))

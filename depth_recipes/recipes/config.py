@@ -18,7 +18,7 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
 __all__ = ["ModelConfig", "DataConfig", "MetaConfig", "StageConfig", "GradAccumConfig", "LossConfig",
            "DistributedConfig", "RecipeConfig", "ConfigError", "PRESETS", "build_config", "config_to_yaml",
-           "load_config", "flat_keys", "dataset_cap", "parse_overrides"]
+           "load_config", "flat_keys", "flatten_overrides", "dataset_cap", "parse_overrides"]
 
 PRESETS = ("paper", "authors")
 OPTIMIZERS = ("adamw", "adam", "sgd")
@@ -165,7 +165,7 @@ def parse_overrides(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, A
             tree = OmegaConf.to_container(OmegaConf.from_dotlist([item]))  # values parse as YAML
         except OmegaConfBaseException as error:
             raise ConfigError(f"Invalid override {item!r}: {str(error).splitlines()[0]}") from None
-        parsed.update(_flatten(tree))
+        parsed.update(flatten_overrides(tree))
     return parsed
 
 
@@ -277,15 +277,16 @@ def load_yaml_overrides(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"Could not parse {path}: {str(error).splitlines()[0]}") from None
     if not isinstance(OmegaConf.to_container(loaded), dict):
         raise ConfigError(f"{path} must hold a mapping of config keys")
-    return _flatten(OmegaConf.to_container(loaded))
+    return flatten_overrides(OmegaConf.to_container(loaded))
 
 
-def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten_overrides(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested mapping of config keys as dotted keys (``data.options`` kept whole)."""
     flat = {}
     for key, value in tree.items():
         dotted = f"{prefix}{key}"
         if isinstance(value, Mapping) and dotted != "data.options":
-            flat.update(_flatten(value, dotted + "."))
+            flat.update(flatten_overrides(value, dotted + "."))
         else:
             flat[dotted] = value
     return flat
