@@ -161,3 +161,16 @@ def test_val_split_renders_other_rooms_than_test(preset):
                                                        views_per_environment=2)[1]["image"])  # deterministic
     with pytest.raises(ValueError, match="Invalid split: 'valid'"):
         create_dataset(f"synthetic/{preset}", "valid", size=SIZE)
+
+
+def test_supersampling_averages_a_finer_render_and_keeps_the_view():
+    plain = create_dataset("synthetic/replica", "train", size=SIZE, views_per_environment=2)
+    fine = create_dataset("synthetic/replica", "train", size=(2 * SIZE[0], 2 * SIZE[1]), views_per_environment=2)
+    smooth = create_dataset("synthetic/replica", "train", size=SIZE, views_per_environment=2, supersample=2)
+    a, b = smooth[1], plain[1]
+    assert torch.allclose(a["image"], torch.nn.functional.avg_pool2d(fine[1]["image"][None], 2)[0])
+    for key in ("depth", "valid", "intrinsics", "pose"):
+        assert torch.equal(a[key], b[key])
+    assert not torch.equal(a["image"], b["image"])
+    with pytest.raises(ValueError, match="Invalid supersample: 0"):
+        create_dataset("synthetic/replica", "train", size=SIZE, supersample=0)

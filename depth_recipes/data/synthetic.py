@@ -303,11 +303,16 @@ class SyntheticDataset(DepthDataset):
             A cache file that cannot be read, is empty, or holds anything but this view at this
             size (a foreign or stale file) is rendered again and overwritten, with a
             ``RuntimeWarning`` naming it.
+        supersample: render the image at ``supersample`` × the size and area-downsample it, as
+            a camera integrates light over a pixel: at small sizes the textures (stripes, wood
+            grain) are finer than a pixel and alias into moiré otherwise. Scenes, cameras, depth
+            (rendered at the pixel centres) and masks are those of ``supersample=1``.
     """
 
     def __init__(self, preset: str = "replica", split: str = "train", *, environments: int | None = None,
                  views_per_environment: int | None = None, size: tuple[int, int] = (128, 128), seed: int = 0,
-                 cache_dir: str | os.PathLike | None = None, transform=None, cap: float | None = None) -> None:
+                 cache_dir: str | os.PathLike | None = None, transform=None, cap: float | None = None,
+                 supersample: int = 1) -> None:
         super().__init__(transform, cap)
         if preset not in PRESETS:
             raise ValueError(f"Unknown synthetic preset {preset!r}; valid: {sorted(PRESETS)}")
@@ -327,6 +332,9 @@ class SyntheticDataset(DepthDataset):
             if views_per_environment < 1:
                 raise ValueError(f"Invalid views_per_environment: {views_per_environment}")
             config = replace(config, views_per_environment=views_per_environment)
+        if isinstance(supersample, bool) or not isinstance(supersample, int) or supersample < 1:
+            raise ValueError(f"Invalid supersample: {supersample!r} (a positive int)")
+        self.supersample = supersample
         if config.test_only and split == "train":
             raise ValueError(f"synthetic/{preset} is a test-only preset (as the dataset it stands for)")
         n_test = config.environments if config.test_only else max(1, round(config.environments * config.test_fraction))
@@ -343,13 +351,18 @@ class SyntheticDataset(DepthDataset):
         cached = None
         if self.cache_dir is not None:
             h, w = self.size
-            cached = self.cache_dir / self.preset_name / f"s{self.seed}_{h}x{w}_e{environment}_v{view}.pt"
+            ss = f"_ss{self.supersample}" if self.supersample > 1 else ""
+            cached = self.cache_dir / self.preset_name / f"s{self.seed}_{h}x{w}{ss}_e{environment}_v{view}.pt"
             if cached.is_file():
                 item = self._read_cache(cached, f"{self.preset_name}/env{environment:04d}/view{view:04d}")
                 if item is not None:
                     return item
         scene = make_scene(self.preset, environment, self.seed, self.preset_name)
         item = render_view(scene, self.preset, environment, view, self.size, self.seed, self.preset_name)
+        if self.supersample > 1:
+            s, (h, w) = self.supersample, self.size
+            fine = render_view(scene, self.preset, environment, view, (h * s, w * s), self.seed, self.preset_name)
+            item["image"] = torch.nn.functional.avg_pool2d(fine["image"][None], s)[0]
         if cached is not None:
             _save_atomically(item, cached)
         return item
