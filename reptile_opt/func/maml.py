@@ -1,29 +1,37 @@
 """MAML and first-order MAML (Finn et al. 2017) on ``torch.func``, vectorised over tasks.
 
 For each task, θ' = θ − α ∇L_support(θ) (``inner_steps`` times); the meta loss is the mean over
-tasks of L_query(θ'). Its gradient reaches ``model.parameters()`` through the inner
-``torch.func.grad`` calls (second order); with ``first_order=True`` the inner gradients are
-detached, giving FOMAML's ∇L_query(θ').
+tasks of L_query(θ'). Its gradient reaches ``model.parameters()`` through the inner gradients
+(second order); with ``first_order=True`` the inner gradients are detached, giving FOMAML's
+∇L_query(θ').
+
+``step`` works through the K tasks in chunks: each chunk's tasks are adapted together (vmapped)
+and its share of the meta loss is backpropagated at once, so only one chunk's graph is alive at
+a time; the gradients left on the parameters are those of the whole step.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
+import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from .._checks import check_bool, check_choice, check_count, check_rate
 from .reptile import (
     RANDOMNESS,
-    check_chunk_size,
     check_model_and_loss,
     check_no_training_batchnorm,
     check_tasks,
     checked_loss,
 )
 
-__all__ = ["MAML"]
+__all__ = ["MAML", "AUTO_CHUNK_BYTES"]
+
+# chunk_size="auto" vectorises as many tasks as keep their adapted weights, one copy per inner
+# step and one for the query pass, within this many bytes (activations not counted).
+AUTO_CHUNK_BYTES = 64 * 2**20
 
 
 class MAML:
@@ -31,6 +39,17 @@ class MAML:
 
     ``step`` calls ``backward`` on the meta loss, so gradients are left on
     ``model.parameters()`` for your outer optimizer. Tensors are shaped [K, n, ...].
+
+    Args:
+        chunk_size: tasks ``step`` adapts together and backpropagates before the next chunk, so
+            memory holds one chunk's graph, not K tasks'. The gradients equal the all-at-once
+            step's (to float rounding). ``"auto"`` (the default) vectorises all K tasks when
+            ``K × (inner_steps + 1) × parameter bytes`` fits in ``AUTO_CHUNK_BYTES`` (64 MiB;
+            small, dispatch-bound models, where vmap pays), else as many as fit, at least one;
+            one task runs without vmap (big models, where vmap saves no time). ``None``: all K
+            at once; an int: that many (1: the memory of one task's graph).
+        randomness: vmap's randomness (dropout) for vectorised chunks; tasks that run one at a
+            time draw their own random numbers, as ``"different"`` does.
     """
 
     def __init__(
@@ -41,14 +60,17 @@ class MAML:
         inner_lr: float = 0.01,
         first_order: bool = False,
         *,
-        chunk_size: int | None = None,
+        chunk_size: int | str | None = "auto",
         randomness: str = "error",
     ) -> None:
         check_model_and_loss(model, loss_fn, "MAML")
         inner_steps = check_count("inner_steps", inner_steps)
         inner_lr = check_rate("inner_lr", inner_lr)
         check_bool("first_order", first_order)
-        chunk_size = check_chunk_size(chunk_size)
+        if not (chunk_size is None or chunk_size == "auto"):
+            if isinstance(chunk_size, str):
+                raise ValueError(f"Invalid chunk_size: {chunk_size!r} (expected an int, None or 'auto')")
+            chunk_size = check_count("chunk_size", chunk_size)
         check_choice("randomness", randomness, RANDOMNESS)
         self.model = model
         self.loss_fn = loss_fn
@@ -57,9 +79,16 @@ class MAML:
         self.first_order = first_order
         self.chunk_size = chunk_size
         self.randomness = randomness
+        # functional_call's weight tying walks the whole module tree per call (~0.4 ms on a
+        # 121-tensor MLP); it is only needed where a tensor is registered under two names.
+        self._tie_weights = any(
+            len(list(named(remove_duplicate=False))) != len(list(named()))
+            for named in (model.named_parameters, model.named_buffers)
+        )
 
     def _loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], x: Tensor, y: Tensor) -> Tensor:
-        return checked_loss(self.loss_fn, functional_call(self.model, (params, buffers), (x,)), y)
+        prediction = functional_call(self.model, (params, buffers), (x,), tie_weights=self._tie_weights)
+        return checked_loss(self.loss_fn, prediction, y)
 
     def _adapt(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
                steps: int) -> dict[str, Tensor]:
@@ -70,8 +99,35 @@ class MAML:
             params = {k: p - self.inner_lr * grads[k] for k, p in params.items()}
         return params
 
+    def _task_loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
+                   xq: Tensor, yq: Tensor) -> Tensor:
+        """One task's query loss after adaptation, for ``vmap``."""
+        return self._loss(self._adapt(params, buffers, xs, ys, self.inner_steps), buffers, xq, yq)
+
+    def _single_task_loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
+                          xq: Tensor, yq: Tensor) -> Tensor:
+        """``_task_loss`` for one task with ``torch.autograd.grad``: without vmap's batching there
+        is nothing for ``torch.func.grad``'s wrappers to buy, and they cost a third more time."""
+        names, fast = list(params), list(params.values())
+        for _ in range(self.inner_steps):
+            loss = self._loss(dict(zip(names, fast)), buffers, xs, ys)
+            grads = torch.autograd.grad(loss, fast, create_graph=not self.first_order, allow_unused=True,
+                                        materialize_grads=True)
+            fast = [p - self.inner_lr * g for p, g in zip(fast, grads)]
+        return self._loss(dict(zip(names, fast)), buffers, xq, yq)
+
     def params(self) -> dict[str, Tensor]:
         return {n: p for n, p in self.model.named_parameters() if p.requires_grad}
+
+    def tasks_per_chunk(self, num_tasks: int) -> int:
+        """How many of ``num_tasks`` tasks ``step`` adapts and backpropagates at a time."""
+        num_tasks = check_count("num_tasks", num_tasks)
+        if self.chunk_size is None:
+            return num_tasks
+        if self.chunk_size == "auto":
+            weights = sum(p.numel() * p.element_size() for p in self.params().values())
+            return max(1, min(num_tasks, AUTO_CHUNK_BYTES // ((self.inner_steps + 1) * weights)))
+        return min(self.chunk_size, num_tasks)
 
     def adapt(self, support: tuple[Tensor, Tensor], *, steps: int | None = None,
               params: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
@@ -88,23 +144,44 @@ class MAML:
 
     def meta_loss(self, params: dict[str, Tensor], support: tuple[Tensor, Tensor],
                   query: tuple[Tensor, Tensor]) -> Tensor:
-        """Mean query loss after adaptation, differentiable with respect to ``params``."""
+        """Mean query loss after adaptation, differentiable with respect to ``params``.
+
+        One graph over all K tasks (an int ``chunk_size`` is vmap's: it vectorises fewer tasks
+        at a time, but every task's graph lives until the caller's backward); ``step`` is the
+        memory-bounded way to the meta-gradient.
+        """
         support, query = check_support_query(support, query)
         check_no_training_batchnorm(self.model, "MAML")
         buffers = dict(self.model.named_buffers())  # looked up once, not at every inner step
-
-        def task(p, xs, ys, xq, yq):
-            return self._loss(self._adapt(p, buffers, xs, ys, self.inner_steps), buffers, xq, yq)
-
-        per_task = vmap(task, in_dims=(None, 0, 0, 0, 0), chunk_size=self.chunk_size,
+        per_task = vmap(self._task_loss, in_dims=(None, None, 0, 0, 0, 0),
+                        chunk_size=self.chunk_size if isinstance(self.chunk_size, int) else None,
                         randomness=self.randomness)
-        return per_task(params, *support, *query).mean()
+        return per_task(params, buffers, *support, *query).mean()
 
     def step(self, support: tuple[Tensor, Tensor], query: tuple[Tensor, Tensor]) -> Tensor:
-        """Meta loss over K tasks; its gradient is accumulated into ``model.parameters()``."""
-        loss = self.meta_loss(self.params(), support, query)
-        loss.backward()
-        return loss.detach()
+        """Mean meta loss over K tasks; its gradient is accumulated into ``model.parameters()``.
+
+        Tasks go ``tasks_per_chunk(K)`` at a time: adapt, query loss, backward of its share of
+        the mean, then the chunk's graph is freed before the next chunk.
+        """
+        support, query = check_support_query(support, query)
+        check_no_training_batchnorm(self.model, "MAML")
+        params = self.params()
+        buffers = dict(self.model.named_buffers())
+        tasks = support[0].shape[0]
+        chunk = self.tasks_per_chunk(tasks)
+        per_task = vmap(self._task_loss, in_dims=(None, None, 0, 0, 0, 0), randomness=self.randomness)
+        total = None
+        for start in range(0, tasks, chunk):
+            s = slice(start, start + chunk)
+            if chunk == 1:
+                loss = self._single_task_loss(params, buffers, support[0][start], support[1][start],
+                                              query[0][start], query[1][start])
+            else:
+                loss = per_task(params, buffers, support[0][s], support[1][s], query[0][s], query[1][s]).sum()
+            (loss / tasks).backward()
+            total = loss.detach() if total is None else total + loss.detach()
+        return total / tasks
 
 
 def check_support_query(support: object, query: object
