@@ -1,11 +1,13 @@
-"""The paper's two evaluation protocols (../shared/DATASETS.md), chosen per (train, test) pair.
+"""The paper's two evaluation protocols (see docs/protocols.md), chosen per (train, test) pair.
 
 * intra-dataset (test set of the training dataset): the dataset's cap (Hypersim 20 m, else
   10 m), no median scaling; NYUv2 at 480 × 640 also takes the Eigen crop;
 * zero-shot cross-dataset (any other test set): per-image median scaling, 10 m cap.
 
 Predictions are made at the training resolution (``data.size``) and resized bilinearly to the
-ground truth's; metrics are averaged over images, as the paper's code base does.
+ground truth's; metrics are averaged over images, as the paper's code base does. This is the
+evaluation layer: it uses the training layer's data helpers, never the trainer (which takes
+:func:`evaluate_all` as an argument).
 """
 
 from __future__ import annotations
@@ -15,9 +17,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm.auto import tqdm
 
 from .metrics import DepthEvaluator
 from .recipes.config import RecipeConfig, dataset_cap
+from .training.data import collate, create_test_dataset
+from .training.runtime import bars_disabled
 
 __all__ = ["Protocol", "protocol_for", "evaluate", "evaluate_all", "predict"]
 
@@ -53,17 +58,11 @@ def predict(model: nn.Module, image: torch.Tensor, size: tuple[int, int]) -> tor
 
 def evaluate(model: nn.Module, dataset, protocol: Protocol, size: tuple[int, int], *, batch_size: int = 8,
              progress: bool | None = None, desc: str = "eval") -> dict[str, float]:
-    from tqdm.auto import tqdm
-
-    from .train import quiet
-
     device = next(model.parameters()).device
     evaluator = DepthEvaluator(cap=protocol.cap, median_scale=protocol.median_scale, crop=protocol.crop,
                                min_valid_depth=protocol.min_valid_depth)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False,
-                                         collate_fn=lambda items: {k: torch.stack([i[k] for i in items])
-                                                                   for k in ("image", "depth", "valid")})
-    for batch in tqdm(loader, desc=desc, leave=False, disable=quiet(progress)):
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    for batch in tqdm(loader, desc=desc, leave=False, disable=bars_disabled(progress)):
         pred = predict(model, batch["image"].to(device), size)
         evaluator.update(pred.cpu(), batch["depth"], valid=batch["valid"])
     return evaluator.compute()
@@ -72,8 +71,6 @@ def evaluate(model: nn.Module, dataset, protocol: Protocol, size: tuple[int, int
 def evaluate_all(model: nn.Module, config: RecipeConfig, *, progress: bool | None = None
                  ) -> dict[str, dict[str, float]]:
     """``{test dataset: metrics}`` over ``config.data.test``, each under its protocol."""
-    from .train import create_test_dataset
-
     results = {}
     for name in config.data.test:
         protocol = protocol_for(config.data.train, name)

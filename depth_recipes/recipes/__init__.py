@@ -10,7 +10,7 @@
 =============  ==========================================================================
 
 Each recipe is a short function from its resolved :class:`RecipeConfig` to a list of
-:class:`Stage`; the one :class:`~depth_recipes.train.Trainer` runs them.
+:class:`Stage` (data); :class:`~depth_recipes.training.Trainer` runs them.
 """
 
 from __future__ import annotations
@@ -80,7 +80,11 @@ class Recipe:
         return _entry(self.name).build(self.config)
 
     def run(self, out: str | os.PathLike, *, progress: bool | None = None) -> dict[str, dict[str, float]]:
-        """Train (resuming ``out`` if it holds this run unfinished) and evaluate; the test metrics."""
+        """Train (resuming ``out`` if it holds this run unfinished) and evaluate; the test metrics.
+
+        The one call from this layer into the layers below it (training, evaluation), made when
+        a recipe is run: ``depth-recipes list``/``show`` and grid parsing never import them.
+        """
         from ..train import Trainer
 
         return Trainer(self.config, self.stages(), out, progress=progress).fit()

@@ -20,7 +20,7 @@ from .stage import Stage
 @register_recipe("pretrain", "simple pretraining (5 epochs, AdamW (lr, wd) = (1e-3, 0.1)), then DSL")
 def pretrain(config: RecipeConfig) -> list[Stage]:
     return [Stage("pretrain", "supervised", config.pretrain.epochs, config.pretrain),
-            Stage("supervised", "supervised", config.train.epochs, config.train)]
+            Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]
 
 
 @register_recipe("grad_accum", "gradient accumulation (4 steps, lr 1.2e-3): setting 1 (first stage) or 2 (in DSL)")
@@ -28,6 +28,6 @@ def grad_accum(config: RecipeConfig) -> list[Stage]:
     accum = config.grad_accum
     accumulating = replace(config.train, lr=accum.lr, accumulation_steps=accum.steps)
     if accum.setting == 2:
-        return [Stage("supervised", "supervised", config.train.epochs, accumulating)]
+        return [Stage("supervised", "supervised", config.train.epochs, accumulating, evaluated=True)]
     return [Stage("pretrain", "supervised", accum.epochs, replace(accumulating, epochs=accum.epochs)),
-            Stage("supervised", "supervised", config.train.epochs, config.train)]
+            Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]

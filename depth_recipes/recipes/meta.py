@@ -23,4 +23,4 @@ def meta_only(config: RecipeConfig) -> list[Stage]:
 @register_recipe("meta_init", "Algorithm 1: Reptile prior learning (5 epochs, L=4, K=50), then DSL")
 def meta_init(config: RecipeConfig) -> list[Stage]:
     return [Stage("meta", "reptile", config.meta.epochs, config.meta),
-            Stage("supervised", "supervised", config.train.epochs, config.train)]
+            Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]

@@ -13,4 +13,4 @@ from .stage import Stage
 
 @register_recipe("supervised", "direct supervised learning (DSL): AdamW 3e-4, wd 0.01, 15 epochs, L2")
 def supervised(config: RecipeConfig) -> list[Stage]:
-    return [Stage("supervised", "supervised", config.train.epochs, config.train)]
+    return [Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]

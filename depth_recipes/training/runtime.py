@@ -1,0 +1,67 @@
+"""Where and how a run executes: the device, torch.distributed, seeds and progress bars."""
+
+from __future__ import annotations
+
+import os
+import random
+import zlib
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..recipes.config import ConfigError
+
+__all__ = ["resolve_device", "init_distributed", "seed_of", "seed_everything", "bars_disabled"]
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` (CUDA, else MPS, else CPU) or a torch device name; ConfigError if unavailable."""
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"Invalid device: {name!r} (valid: auto, cpu, cuda, cuda:N, mps)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name} asked for, but CUDA is not available here")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device={name} asked for, but MPS is not available here")
+    return device
+
+
+def init_distributed(device: str) -> tuple[int, int]:
+    """(rank, world size): joins the process group torchrun describes (WORLD_SIZE > 1) if needed."""
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
+            return 0, 1
+        cuda = device.startswith("cuda") or device == "auto" and torch.cuda.is_available()
+        dist.init_process_group("nccl" if cuda else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def seed_of(*keys: Any) -> int:
+    """A seed from keys (run seed, purpose, stage, epoch, ...): stable across runs and machines."""
+    return zlib.crc32("/".join(map(str, keys)).encode())
+
+
+def seed_everything(seed: int, deterministic: bool) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    if deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+
+
+def bars_disabled(progress: bool | None) -> bool | None:
+    """tqdm's ``disable`` for a ``progress`` flag: ``None`` (the default) hides bars when stderr
+    is not a terminal."""
+    return None if progress is None else not progress

@@ -1,0 +1,216 @@
+"""One object per stage kind: its optimizer, its update loop and its step counts.
+
+A recipe's :class:`~depth_recipes.recipes.Stage` is data (a name, a kind, epochs, settings);
+:func:`stage_runner` gives the object that trains it: :class:`SupervisedStage` (AdamW/Adam/SGD,
+an LR schedule, gradient accumulation), :class:`ReptileStage` (``ReptileOptimizer`` over
+``FineGrainedTasks``) or :class:`FirstOrderMAMLStage` (``FirstOrderMAML`` on support/query
+halves of each batch). Each yields one logged row per update; the trainer around them is the
+same for all.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from reptile_opt import FineGrainedTasks, GradientAccumulation, ReptileOptimizer
+from reptile_opt.fomaml import FirstOrderMAML
+from reptile_opt.func import split_support_query
+
+from ..data.transforms import TaskAugmentation
+from ..recipes.stage import Stage
+from .runtime import seed_of
+
+__all__ = ["StageRunner", "SupervisedStage", "ReptileStage", "FirstOrderMAMLStage", "STAGE_RUNNERS", "stage_runner"]
+
+LossFn = Callable[[nn.Module, dict], Tensor]  # (model, batch on the CPU) -> the mean loss
+
+
+class StageRunner:
+    """Trains one :class:`Stage`: ``updates(model, batches)`` yields a row per update."""
+
+    kind: ClassVar[str]
+
+    def __init__(self, stage: Stage, model: nn.Module, loss: LossFn, *, updates: int, seed: int, rank: int = 0,
+                 world_size: int = 1, local_mode: bool = False) -> None:
+        self.stage, self.loss, self.seed = stage, loss, seed
+        self.rank, self.world_size, self.local_mode = rank, world_size, local_mode
+        self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+        self.augment_rng: torch.Generator | None = None
+        self.optimizer = self._optimizer([p for p in model.parameters() if p.requires_grad], updates)
+
+    # Step counts are the stage's (recipes compute-match on them before any training).
+    @property
+    def batches_per_update(self) -> int:
+        return self.stage.batches_per_update
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.stage.steps_per_update
+
+    def _optimizer(self, params: list[Tensor], updates: int) -> torch.optim.Optimizer:
+        raise NotImplementedError
+
+    def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
+        raise NotImplementedError
+
+    def end_update(self) -> None:
+        """After each update (its row logged with the lr it used): the LR schedule's step."""
+        if self.scheduler is not None:
+            self.scheduler.step()
+
+    @property
+    def synced(self) -> bool:
+        """Whether the model trains under DDP (gradients all-reduced at every step)."""
+        return self.world_size > 1
+
+    def state_dict(self) -> dict[str, Any]:
+        """The checkpoint's stage entries (their keys predate this class: old checkpoints load)."""
+        return {"optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
+                "augment_rng": self.augment_rng.get_state() if self.augment_rng is not None else None}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.scheduler is not None:
+            self.scheduler.load_state_dict(state["scheduler"])
+        if self.augment_rng is not None:
+            self.augment_rng.set_state(state["augment_rng"])
+
+
+class SupervisedStage(StageRunner):
+    """AdamW/Adam/SGD with an optional cosine schedule (stepped per update) and accumulation."""
+
+    kind = "supervised"
+
+    def _optimizer(self, params: list[Tensor], updates: int) -> torch.optim.Optimizer:
+        settings = self.stage.settings
+        make = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam, "sgd": torch.optim.SGD}[settings.optimizer]
+        optimizer = make(params, lr=settings.lr, weight_decay=settings.weight_decay)
+        if settings.schedule == "cosine":  # on the inner optimizer: one step per update, not per batch
+            self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(updates, 1),
+                                                                        eta_min=settings.min_lr)
+        if settings.accumulation_steps > 1:
+            return GradientAccumulation(optimizer, settings.accumulation_steps)
+        return optimizer
+
+    def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
+        losses: list[float] = []
+        for batch in batches:
+            self.optimizer.zero_grad()
+            loss = self.loss(model, batch)
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+            if len(losses) == self.batches_per_update:
+                yield {"loss": sum(losses) / len(losses), "lr": self.optimizer.param_groups[0]["lr"]}
+                losses = []
+
+
+class ReptileStage(StageRunner):
+    """Eq. 1–2: L plain-SGD inner steps per meta-iteration over fine-grained tasks, then the meta step.
+
+    Each row carries ``loss`` (the mean of the L inner losses), ``loss_first`` (the meta
+    parameters' loss on the new batch), ``loss_last``, ``loss_drop`` = 1 − loss_last / loss_first
+    and ``explore_distance`` = ‖θᴸ − θ⁰‖ (L2 over all trainable parameters: how far the inner
+    trajectory went), measured in a meta-step pre-hook before the meta step moves θ⁰.
+    """
+
+    kind = "reptile"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        settings = self.stage.settings
+        self.augment = None
+        if settings.augment:
+            self.augment_rng = torch.Generator().manual_seed(seed_of(self.seed, "augment", self.rank))
+            self.augment = TaskAugmentation(generator=self.augment_rng)
+        self._explore_distance = math.nan
+        self.optimizer.register_meta_step_pre_hook(self._measure_exploration)
+
+    @property
+    def synced(self) -> bool:
+        return self.world_size > 1 and not self.local_mode  # local mode: ranks explore alone
+
+    def _optimizer(self, params: list[Tensor], updates: int) -> torch.optim.Optimizer:
+        settings = self.stage.settings
+        inner = torch.optim.SGD(params, lr=settings.inner_lr)  # eq. 1: plain SGD inner steps
+        local = {"process_group": torch.distributed.group.WORLD} if self.local_mode else {}
+        return ReptileOptimizer(inner, settings.inner_steps, meta_lr=settings.meta_lr, **local)
+
+    @torch.no_grad()
+    def _measure_exploration(self, optimizer: ReptileOptimizer) -> None:
+        explored = [p for group in optimizer.inner.param_groups for p in group["params"]]
+        squares = sum(float((p.detach().to(s.dtype) - s).pow(2).sum())
+                      for p, s in zip(explored, optimizer.meta_parameters(), strict=True))
+        self._explore_distance = math.sqrt(squares)
+
+    def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
+        settings = self.stage.settings
+        buffers = None
+        losses: list[float] = []
+        for batch in FineGrainedTasks(batches, settings.inner_steps, settings.mode, self.augment):
+            if settings.discard_bn_stats and not losses:
+                buffers = [b.detach().clone() for b in model.buffers()]
+            done = self.optimizer.meta_step_count
+            self.optimizer.zero_grad()
+            loss = self.loss(model, batch)
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+            if self.optimizer.meta_step_count > done:
+                if buffers is not None:  # the authors discard the inner trajectory's BN statistics
+                    with torch.no_grad():
+                        for b, saved in zip(model.buffers(), buffers, strict=True):
+                            b.copy_(saved)
+                yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
+                       "loss_drop": 1 - losses[-1] / losses[0] if losses[0] else None,
+                       "explore_distance": self._explore_distance}
+                losses = []
+
+
+class FirstOrderMAMLStage(StageRunner):
+    """First-order MAML: each batch split into support and query halves; L support steps of
+    plain SGD (α), then the query gradient at θ' through an SGD meta step of lr β·α·L (the size of
+    Reptile's step for the same (α, β, L) to first order)."""
+
+    kind = "fomaml"
+
+    def _optimizer(self, params: list[Tensor], updates: int) -> torch.optim.Optimizer:
+        settings = self.stage.settings
+        meta_lr = settings.meta_lr * settings.inner_lr * settings.inner_steps
+        return FirstOrderMAML(torch.optim.SGD(params, lr=settings.inner_lr), settings.inner_steps,
+                              meta_optimizer=functools.partial(torch.optim.SGD, lr=meta_lr))
+
+    def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
+        for batch in batches:
+            keys = list(batch)
+            halves = split_support_query(*(batch[k] for k in keys), dim=0)
+            support, query = (dict(zip(keys, half, strict=True)) for half in halves)
+            losses = []
+            for _ in range(self.stage.settings.inner_steps):
+                self.optimizer.zero_grad()
+                loss = self.loss(model, support)
+                loss.backward()
+                self.optimizer.step()
+                losses.append(loss.item())
+            self.optimizer.zero_grad()
+            query_loss = self.loss(model, query)
+            query_loss.backward()  # ∇L_query(θ'): the first-order meta-gradient
+            self.optimizer.step()  # the (L + 1)-th step: θ ← θ⁰, then the meta step
+            yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
+                   "query_loss": query_loss.item()}
+
+
+STAGE_RUNNERS: dict[str, type[StageRunner]] = {cls.kind: cls for cls in (SupervisedStage, ReptileStage,
+                                                                          FirstOrderMAMLStage)}
+
+
+def stage_runner(stage: Stage) -> type[StageRunner]:
+    """The class that trains ``stage`` (by its kind)."""
+    return STAGE_RUNNERS[stage.kind]

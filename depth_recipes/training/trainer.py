@@ -1,0 +1,199 @@
+"""The one trainer every recipe runs on: its stages in order, checkpoints, logs, the final test.
+
+The same command resumes a killed run from ``checkpoint.pt`` and ends bit-identical to an
+uninterrupted one: a checkpoint (every ``checkpoint_every`` optimizer steps, at the next update
+boundary, and at every stage boundary) holds the model, the stage's optimizer state, the RNG
+states and the position in the data (stage, epoch, update); the epoch orders are drawn from
+(seed, stage, epoch), so no loader state is saved. A checkpoint written at a stage boundary
+holds no optimizer state: the next stage starts afresh from its weights.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from ..losses import DepthLoss
+from ..models import DepthNet
+from ..recipes.config import ConfigError, RecipeConfig
+from ..recipes.stage import Stage
+from .data import EpochOrder, create_train_dataset, epoch_loader, median_depth
+from .loggers import MetricsLogger
+from .run_folder import RunFolder
+from .runtime import bars_disabled, init_distributed, resolve_device, seed_everything, seed_of
+from .stages import StageRunner, stage_runner
+
+__all__ = ["Trainer", "build_model", "Evaluate"]
+
+# (model, config, progress) -> {test dataset: metrics}: the evaluation layer's evaluate_all.
+Evaluate = Callable[..., dict[str, dict[str, float]]]
+
+
+def build_model(config: RecipeConfig, init_depth: float | None = None) -> DepthNet:
+    """The run's DepthNet; ``init_depth`` (metres) overrides ``model.init_depth``."""
+    init_depth = config.model.init_depth if init_depth is None else init_depth
+    return DepthNet(config.model.encoder, pretrained=config.model.pretrained,
+                    pretrained_path=config.model.pretrained_path, min_depth=config.model.min_depth,
+                    max_depth=config.model.max_depth, init_depth=init_depth,
+                    layer_scale_init=config.model.layer_scale_init)
+
+
+def _position(stage: int, epoch: int = 0, update: int = 0, step: int = 0) -> dict[str, int]:
+    return {"stage": stage, "epoch": epoch, "update": update, "step": step}
+
+
+class Trainer:
+    """Runs a recipe's stages into a run folder and tests the result with ``evaluate``.
+
+    ``evaluate(model, config, progress=...)`` gives ``results.json`` (and the ``eval`` rows of
+    ``eval_every``); ``depth_recipes.evaluation.evaluate_all`` is what recipes use.
+    """
+
+    def __init__(self, config: RecipeConfig, stages: list[Stage], out: str | os.PathLike, *,
+                 evaluate: Evaluate, progress: bool | None = None) -> None:
+        self.config, self.stages, self.run = config, stages, RunFolder(out)
+        self.evaluate, self.progress = evaluate, progress
+        self.rank, self.world_size = init_distributed(config.device)
+        self.device = resolve_device(config.device)
+        if self.world_size > 1 and self.device.type == "cuda":
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        self.loss_fn = DepthLoss(config.loss.smoothness_weight)
+        self.logger: MetricsLogger | None = None
+
+    def loss(self, model: nn.Module, batch: dict) -> Tensor:
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        return self.loss_fn(model(batch["image"]), batch["depth"], batch["valid"], batch["image"])
+
+    def runner(self, index: int, model: nn.Module, updates: int) -> StageRunner:
+        """The object that trains stage ``index`` (its optimizer built over ``model``)."""
+        stage = self.stages[index]
+        return stage_runner(stage)(stage, model, self.loss, updates=updates, seed=self.config.seed, rank=self.rank,
+                                   world_size=self.world_size,
+                                   local_mode=self.world_size > 1 and self.config.distributed.mode == "local")
+
+    def loader(self, dataset: Dataset, index: int, epoch: int, start: int, stop: int):
+        """Batches ``start`` to ``stop`` of stage ``index``'s order in ``epoch``."""
+        stage = self.stages[index]
+        order = EpochOrder(len(dataset), seed_of(self.config.seed, "order", index, epoch), start * stage.batch_size,
+                           stop * stage.batch_size, rank=self.rank, world=self.world_size)
+        return epoch_loader(dataset, order, stage.batch_size, num_workers=self.config.data.num_workers,
+                            worker_seed=seed_of(self.config.seed, "workers", epoch),
+                            pin_memory=self.device.type == "cuda")
+
+    # ---- the run ------------------------------------------------------------------------------
+    def fit(self) -> dict[str, dict[str, float]]:
+        """Train (or resume) and evaluate; returns the results written to results.json."""
+        self.run.check(self.config)
+        if self.run.finished:
+            return self.run.read_results()
+        checkpoint = self.run.load_checkpoint()
+        self.run.path.mkdir(parents=True, exist_ok=True)
+        if self.rank == 0:
+            self.run.write_config(self.config)
+        seed_everything(self.config.seed, self.config.deterministic)
+        train_data = create_train_dataset(self.config) if checkpoint is None or \
+            checkpoint["progress"]["stage"] < len(self.stages) else None
+        init_depth = self.config.model.init_depth
+        if init_depth is None and checkpoint is None:  # a resumed run loads its weights instead
+            init_depth = min(max(median_depth(train_data), self.config.model.min_depth * 1.01),
+                             self.config.model.max_depth * 0.99)
+        model = build_model(self.config, init_depth).to(self.device)
+        position = _position(0)
+        if checkpoint is not None:
+            model.load_state_dict(checkpoint["model"])
+            position = dict(checkpoint["progress"])
+            torch.set_rng_state(checkpoint["rng"])
+            if checkpoint.get("cuda_rng") is not None and self.device.type == "cuda":
+                torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
+            if self.rank == 0:
+                self.run.truncate_metrics(checkpoint["metrics_lines"])
+        elif self.run.metrics.exists() and self.rank == 0:
+            self.run.metrics.unlink()  # rows of a run killed before its first checkpoint
+        self.logger = MetricsLogger(self.run, rank=self.rank)
+        for index in range(position["stage"], len(self.stages)):
+            resumed = checkpoint if checkpoint is not None and position["stage"] == index else None
+            self._run_stage(index, model, train_data, position if resumed else _position(index), resumed)
+        self._save_checkpoint(model, _position(len(self.stages)))
+        if self.rank == 0:  # the ranks hold the same weights: one evaluates and writes
+            results = self.evaluate(model, self.config, progress=self.progress)
+            self.run.write_weights(model)
+            self.run.write_results(results)
+        self.logger.close()
+        if self.world_size > 1:
+            torch.distributed.barrier()
+        return self.run.read_results()
+
+    def _save_checkpoint(self, model: nn.Module, position: dict, runner: StageRunner | None = None) -> None:
+        lines = self.logger.flush()
+        if self.rank != 0:
+            return
+        stage_state = runner.state_dict() if runner is not None else \
+            {"optimizer": None, "scheduler": None, "augment_rng": None}
+        self.run.save_checkpoint({
+            "model": model.state_dict(),
+            **stage_state,
+            "progress": position,
+            "rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
+            "metrics_lines": lines,
+        })
+
+    def _run_stage(self, index: int, model: nn.Module, dataset: Dataset, position: dict,
+                   checkpoint: dict[str, Any] | None) -> None:
+        from tqdm.auto import tqdm
+
+        stage = self.stages[index]
+        batches = len(dataset) // self.world_size // stage.batch_size
+        updates_per_epoch = batches // stage.batches_per_update
+        if stage.epochs and updates_per_epoch == 0:
+            raise ConfigError(f"Stage {stage.name}: {len(dataset)} training images make no full update "
+                              f"({stage.batches_per_update} batch(es) of {stage.batch_size} on each of "
+                              f"{self.world_size} process(es)); lower the batch size or raise data.train_limit")
+        runner = self.runner(index, model, updates_per_epoch * stage.epochs)
+        # A checkpoint of a stage boundary holds no optimizer state: the stage starts afresh there.
+        if checkpoint is not None and checkpoint["optimizer"] is not None:
+            runner.load_state_dict(checkpoint)
+        model.train()
+        net = self._wrap(model, runner)
+        bar = tqdm(total=updates_per_epoch * stage.epochs,
+                   initial=position["epoch"] * updates_per_epoch + position["update"],
+                   desc=f"{self.config.recipe}: {stage.name}", unit="update", leave=False,
+                   disable=True if self.rank != 0 else bars_disabled(self.progress))
+        since_checkpoint = 0
+        for epoch in range(position["epoch"], stage.epochs):
+            start = position["update"] if epoch == position["epoch"] else 0
+            loader = self.loader(dataset, index, epoch, start * stage.batches_per_update,
+                                 updates_per_epoch * stage.batches_per_update)
+            for update, row in enumerate(runner.updates(net, loader), start + 1):
+                runner.end_update()
+                position = _position(index, epoch, update, position["step"] + stage.steps_per_update)
+                self.logger.log({"stage": stage.name, "epoch": epoch, "step": position["step"], **row})
+                bar.update()
+                bar.set_postfix(loss=f"{row['loss']:.4f}", refresh=False)
+                since_checkpoint += stage.steps_per_update
+                if since_checkpoint >= self.config.checkpoint_every:
+                    self._save_checkpoint(model, position, runner)
+                    since_checkpoint = 0
+            position = _position(index, epoch + 1, 0, position["step"])
+            if stage.evaluated and self.config.eval_every and (epoch + 1) % self.config.eval_every == 0:
+                self.logger.log({"stage": "eval", "epoch": epoch, "step": position["step"],
+                                 **{f"{k}/{name}": v for name, m in self.evaluate(model, self.config,
+                                                                                  progress=False).items()
+                                    for k, v in m.items()}})
+                model.train()
+        bar.close()
+        self._save_checkpoint(model, _position(index + 1))
+
+    def _wrap(self, model: nn.Module, runner: StageRunner) -> nn.Module:
+        """DDP (gradients all-reduced at every step) where the stage is synced; else the model."""
+        if not runner.synced:
+            return model
+        from torch.nn.parallel import DistributedDataParallel
+
+        device_ids = [self.device.index] if self.device.type == "cuda" else None
+        return DistributedDataParallel(model, device_ids=device_ids)
