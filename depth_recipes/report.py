@@ -1,4 +1,10 @@
-"""Tables in the paper's layout, loss curves and depth panels, and a self-contained HTML report."""
+"""Tables in the paper's layout, loss curves and depth panels, and a self-contained HTML report.
+
+A :class:`Table` is the one table model: built once from values, rendered to Markdown
+(``tables.md``, the terminal) and to HTML (``report.html``) without re-parsing, so a label may
+hold any character. Figures are built on matplotlib's object API (``matplotlib.figure.Figure``):
+the user's pyplot backend and open figures are never touched.
+"""
 
 from __future__ import annotations
 
@@ -8,20 +14,53 @@ import io
 import math
 import statistics
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
-__all__ = ["TABLE_METRICS", "metrics_table", "comparison_table", "change_percent", "loss_curves_figure",
-           "depth_panels_figure", "write_html_report", "ERROR_VARIANCE", "welch_p_value", "ablation_table",
-           "meta_curves_figure"]
+from .files import atomic_write_text
+
+__all__ = ["Table", "TABLE_METRICS", "ERROR_VARIANCE", "format_values", "metrics_table", "comparison_table",
+           "change_percent", "loss_curves_figure", "depth_panels_figure", "meta_curves_figure", "write_html_report"]
 
 # (key, header, scale): the paper's columns, δ in %.
 TABLE_METRICS = (("mae", "MAE", 1.0), ("abs_rel", "AbsRel", 1.0), ("rmse", "RMSE", 1.0),
                  ("delta1", "δ1 %", 100.0), ("delta2", "δ2 %", 100.0), ("delta3", "δ3 %", 100.0))
+ERROR_VARIANCE = ("error_var", "Var|e|", 1.0)  # the supplement's Var|pred − gt|
 
 
-def _cell(values: Sequence[float], scale: float) -> str:
+@dataclass
+class Table:
+    """Rows of text cells under a header; the first column left-aligned, the others right."""
+
+    header: list[str]
+    rows: list[list[str]] = field(default_factory=list)
+
+    def add(self, *cells: object) -> None:
+        if len(cells) != len(self.header):
+            raise ValueError(f"A row of {len(cells)} cells for a table of {len(self.header)} columns")
+        self.rows.append([str(c) for c in cells])
+
+    def to_markdown(self) -> str:
+        def line(cells: Sequence[str]) -> str:
+            return "| " + " | ".join(c.replace("|", "\\|").replace("\n", " ") for c in cells) + " |"
+
+        rule = "|---|" + "---:|" * (len(self.header) - 1)
+        return "\n".join([line(self.header), rule, *(line(row) for row in self.rows)])
+
+    def to_html(self) -> str:
+        def line(cells: Sequence[str], tag: str) -> str:
+            return "<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells) + "</tr>"
+
+        return "\n".join(["<table>" + line(self.header, "th"), *(line(r, "td") for r in self.rows)]) + "</table>"
+
+    def __str__(self) -> str:
+        return self.to_markdown()
+
+
+def format_values(values: Sequence[float], scale: float) -> str:
+    """One value, or mean ± std of several (δ columns in %, one decimal; the rest three)."""
     values = [v * scale for v in values]
     digits = 1 if scale == 100.0 else 3
     if len(values) == 1:
@@ -34,50 +73,48 @@ def change_percent(value: float, baseline: float) -> float:
     return math.nan if baseline == 0 else 100.0 * (value - baseline) / baseline
 
 
-def metrics_table(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> str:
-    """A Markdown table: one row per method, each a list of metric dicts (one per seed)."""
-    lines = ["| method | " + " | ".join(h for _, h, _ in TABLE_METRICS) + " |",
-             "|---|" + "---:|" * len(TABLE_METRICS)]
+def metrics_table(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> Table:
+    """One row per method, each a list of metric dicts (one per seed)."""
+    table = Table(["method", *(h for _, h, _ in TABLE_METRICS)])
     for method, runs in rows.items():
-        lines.append(f"| {method} | " + " | ".join(_cell([r[k] for r in runs], s) for k, _, s in TABLE_METRICS)
-                     + " |")
-    return "\n".join(lines)
+        table.add(method, *(format_values([r[k] for r in runs], s) for k, _, s in TABLE_METRICS))
+    return table
 
 
 def comparison_table(rows: Mapping[str, Sequence[Mapping[str, float]]], treated: str,
-                     baselines: Sequence[str]) -> str:
+                     baselines: Sequence[str]) -> Table:
     """``metrics_table`` plus one row per baseline: the treated method's change against it, in %."""
-    table = [metrics_table(rows)]
+    table = metrics_table(rows)
     mean = {m: {k: statistics.mean(r[k] for r in runs) for k, _, _ in TABLE_METRICS} for m, runs in rows.items()}
     for base in baselines:
-        changes = [change_percent(mean[treated][k], mean[base][k]) for k, _, _ in TABLE_METRICS]
-        table.append(f"| {treated} vs {base}, Δ% | " + " | ".join(f"{c:+.1f}%" for c in changes) + " |")
-    return "\n".join(table)
+        table.add(f"{treated} vs {base}, Δ%",
+                  *(f"{change_percent(mean[treated][k], mean[base][k]):+.1f}%" for k, _, _ in TABLE_METRICS))
+    return table
+
+
+def _figure(rows: int, columns: int, figsize: tuple[float, float]):
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=figsize)
+    return figure, figure.subplots(rows, columns, squeeze=False)
 
 
 def _png(figure) -> str:
-    import matplotlib.pyplot as plt
-
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
-    plt.close(figure)
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
 def loss_curves_figure(curves: Mapping[str, Sequence[Mapping]]):
     """One panel per stage; each run's training loss against its step in that stage."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     stages = sorted({row["stage"] for rows in curves.values() for row in rows if "loss" in row})
-    figure, axes = plt.subplots(1, max(len(stages), 1), figsize=(5 * max(len(stages), 1), 3.2), squeeze=False)
-    for ax, stage in zip(axes[0], stages):
+    figure, axes = _figure(1, max(len(stages), 1), (5 * max(len(stages), 1), 3.2))
+    for ax, stage in zip(axes[0], stages, strict=False):  # no stage at all: one empty panel
         for label, rows in curves.items():
             points = [(r["step"], r["loss"]) for r in rows if r["stage"] == stage and "loss" in r]
             if points:
-                ax.plot(*zip(*points), label=label, linewidth=1)
+                steps, losses = zip(*points, strict=True)
+                ax.plot(steps, losses, label=label, linewidth=1)
         ax.set(title=f"{stage} stage", xlabel="optimizer step", ylabel="training loss (L2)", yscale="log")
         ax.legend(fontsize=7)
     return figure
@@ -86,14 +123,9 @@ def loss_curves_figure(curves: Mapping[str, Sequence[Mapping]]):
 def depth_panels_figure(images: torch.Tensor, gts: torch.Tensor, valid: torch.Tensor,
                         predictions: Mapping[str, torch.Tensor], cap: float = 10.0):
     """Rows: test images; columns: image, ground truth, then each method's prediction and |error|."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     columns = ["image", "ground truth"] + [c for m in predictions for c in (m, f"|error| {m}")]
     n = images.shape[0]
-    figure, axes = plt.subplots(n, len(columns), figsize=(1.7 * len(columns), 1.8 * n), squeeze=False)
+    figure, axes = _figure(n, len(columns), (1.7 * len(columns), 1.8 * n))
     for i in range(n):
         mask = valid[i, 0].bool()
         vmax = float(gts[i, 0][mask].max()) if mask.any() else cap
@@ -103,7 +135,7 @@ def depth_panels_figure(images: torch.Tensor, gts: torch.Tensor, valid: torch.Te
             panels.append((pred[i, 0], dict(cmap="magma_r", vmin=0, vmax=vmax)))
             panels.append((torch.where(mask, (pred[i, 0] - gts[i, 0]).abs(), torch.nan),
                            dict(cmap="viridis", vmin=0, vmax=vmax / 4)))
-        for ax, (panel, style), title in zip(axes[i], panels, columns):
+        for ax, (panel, style), title in zip(axes[i], panels, columns, strict=True):
             ax.imshow(panel.numpy(), **style)
             ax.set_xticks([])
             ax.set_yticks([])
@@ -112,93 +144,16 @@ def depth_panels_figure(images: torch.Tensor, gts: torch.Tensor, valid: torch.Te
     return figure
 
 
-def _markdown_table_html(table: str) -> str:
-    rows = [line.strip("|").split("|") for line in table.splitlines() if not set(line) <= set("|-: ")]
-    head, body = rows[0], rows[1:]
-    out = ["<table><tr>" + "".join(f"<th>{html.escape(c.strip())}</th>" for c in head) + "</tr>"]
-    out += ["<tr>" + "".join(f"<td>{html.escape(c.strip())}</td>" for c in row) + "</tr>" for row in body]
-    return "\n".join(out) + "</table>"
-
-
-def write_html_report(path: str | Path, title: str, sections: Sequence[tuple[str, str, object]]) -> Path:
-    """A single HTML file, images inlined. ``sections``: (heading, text, content), where content is
-    a Markdown table (str), a matplotlib figure, or None."""
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
-             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}</style>",
-             f"</head><body><h1>{html.escape(title)}</h1>"]
-    for heading, text, content in sections:
-        parts.append(f"<h2>{html.escape(heading)}</h2>")
-        if text:
-            parts.append(f"<p>{html.escape(text)}</p>")
-        if isinstance(content, str):
-            parts.append(_markdown_table_html(content))
-        elif content is not None:
-            parts.append(f"<img alt='{html.escape(heading)}' src='data:image/png;base64,{_png(content)}'>")
-    parts.append("</body></html>")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(parts), encoding="utf-8")
-    tmp.replace(path)
-    return path
-
-
-# ---- ablation grids (depth_recipes.ablate) ---------------------------------------------------
-ERROR_VARIANCE = ("error_var", "Var|e|", 1.0)  # the supplement's Var|pred − gt|
-
-
-def welch_p_value(a: Sequence[float], b: Sequence[float]) -> float:
-    """Welch's two-sided t-test p-value of two seed samples; NaN with fewer than two of either."""
-    if len(a) < 2 or len(b) < 2:
-        return math.nan
-    if statistics.stdev(a) == 0 and statistics.stdev(b) == 0:
-        return 0.0 if statistics.mean(a) != statistics.mean(b) else 1.0
-    from scipy.stats import ttest_ind
-
-    return float(ttest_ind(a, b, equal_var=False).pvalue)
-
-
-def ablation_table(rows: Mapping[str, Sequence[Mapping[str, float]]],
-                   comparisons: Sequence[tuple[str, str] | tuple[str, str, str]],
-                   metrics: Sequence[tuple[str, str, float]] = TABLE_METRICS, alpha: float = 0.05) -> str:
-    """A Markdown table in the paper's layout, mean ± std over seeds (n: how many), and per
-    (treated, baseline[, label]) pair the treated row's change in %, right below the later of
-    the two rows; ``*`` where Welch's t-test over the seeds gives p < ``alpha`` (a difference
-    larger than the seed spread explains)."""
-    lines = ["| method | n | " + " | ".join(h for _, h, _ in metrics) + " |",
-             "|---|---:|" + "---:|" * len(metrics)]
-    order = list(rows)
-    placed = [(max(order.index(c[0]), order.index(c[1])), c) for c in comparisons
-              if rows.get(c[0]) and rows.get(c[1])]
-    for index, (method, runs) in enumerate(rows.items()):
-        lines.append(f"| {method} | {len(runs)} | "
-                     + " | ".join(_cell([r[k] for r in runs], s) for k, _, s in metrics) + " |")
-        for _, comparison in (p for p in placed if p[0] == index):
-            treated, base = comparison[:2]
-            label = comparison[2] if len(comparison) > 2 else f"{treated} vs {base}"
-            cells = []
-            for key, _, _ in metrics:
-                a, b = [r[key] for r in rows[treated]], [r[key] for r in rows[base]]
-                mark = "*" if welch_p_value(a, b) < alpha else ""
-                cells.append(f"{change_percent(statistics.mean(a), statistics.mean(b)):+.1f}%{mark}")
-            lines.append(f"| {label}, Δ% | | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: Sequence[str] = ("loss_first",)):
     """The paper's Fig. 4: meta-stage training loss per method, mean over seeds (band: min–max).
 
     ``curves``: {method: [metrics.jsonl rows of each seed]}; one panel per key of ``keys``
-    (``loss_first``: the meta weights' loss on each new batch, before the inner steps).
+    (``loss_first``: the meta parameters' loss on each new batch, before the inner steps).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
-    figure, axes = plt.subplots(1, len(keys), figsize=(5.5 * len(keys), 3.4), squeeze=False)
-    for ax, key in zip(axes[0], keys):
+    figure, axes = _figure(1, len(keys), (5.5 * len(keys), 3.4))
+    for ax, key in zip(axes[0], keys, strict=True):
         for label, runs in curves.items():
             series = [[r[key] for r in rows if r.get("stage") == "meta" and key in r] for rows in runs]
             n = min((len(s) for s in series), default=0)
@@ -211,3 +166,23 @@ def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: 
         ax.set(title=f"meta stage: {key}", xlabel="meta-iteration", ylabel="training loss (L2)", yscale="log")
         ax.legend(fontsize=7)
     return figure
+
+
+def write_html_report(path: str | Path, title: str, sections: Sequence[tuple[str, str, object]]) -> Path:
+    """A single HTML file, images inlined. ``sections``: (heading, text, content), where content is
+    a :class:`Table`, a matplotlib figure, or None."""
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}"
+             "td:first-child,th:first-child{text-align:left}</style>",
+             f"</head><body><h1>{html.escape(title)}</h1>"]
+    for heading, text, content in sections:
+        parts.append(f"<h2>{html.escape(heading)}</h2>")
+        if text:
+            parts.append(f"<p>{html.escape(text)}</p>")
+        if isinstance(content, Table):
+            parts.append(content.to_html())
+        elif content is not None:
+            parts.append(f"<img alt='{html.escape(heading)}' src='data:image/png;base64,{_png(content)}'>")
+    parts.append("</body></html>")
+    return atomic_write_text(path, "\n".join(parts))

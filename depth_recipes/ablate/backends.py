@@ -1,0 +1,216 @@
+"""Where cells run. Every backend runs :func:`run_cell_process` per cell: a thread pool of
+``workers`` threads locally, one Ray task per cell remotely. A backend reports each cell's
+:class:`CellOutcome` as it ends; the driver (``run_grid``) writes status and tables from them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..recipes.config import ConfigError
+from ..training.run_folder import RunFolder
+from .cell import PARENT_PID_VARIABLE
+from .schema import Cell
+
+__all__ = ["CellOutcome", "CellCommand", "cell_spec", "cell_command", "run_cell_process", "cell_outcome",
+           "LocalBackend", "RayBackend", "Backend"]
+
+# The command line of a cell process from its spec; tests stub it to schedule without training.
+CellCommand = Callable[[Mapping[str, Any]], Sequence[str]]
+Report = Callable[["CellOutcome"], None]
+
+
+@dataclass
+class CellOutcome:
+    cell: str
+    status: str  # "finished", "skipped" (finished before this run), "failed"
+    wall_s: float = 0.0
+    log: str = ""
+    message: str = ""
+    host: str = ""
+
+
+def cell_spec(cell: Cell, out: Path, threads: int) -> dict[str, Any]:
+    return {"recipe": cell.method.recipe, "overrides": dict(cell.overrides), "folder": str(out / "cells" / cell.name),
+            "threads": threads}
+
+
+def cell_command(spec: Mapping[str, Any]) -> list[str]:
+    return [sys.executable, "-m", "depth_recipes.ablate.cell", json.dumps(spec)]
+
+
+def _cell_env(threads: int, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    env = {**os.environ, **(extra or {})}
+    for key in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        env[key] = str(threads)
+    env[PARENT_PID_VARIABLE] = str(os.getpid())
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def run_cell_process(spec: Mapping[str, Any], env: Mapping[str, str] | None = None, *,
+                     command: CellCommand = cell_command,
+                     started: Callable[[subprocess.Popen], None] | None = None) -> dict[str, Any]:
+    """Run one cell in a fresh process, its output appended to ``log.txt`` under a ``====``
+    header per attempt; its return code, host and wall time."""
+    folder = Path(spec["folder"])
+    folder.mkdir(parents=True, exist_ok=True)
+    host = socket.gethostname()
+    start = time.monotonic()
+    with open(folder / "log.txt", "a") as log:
+        gpu = f", GPU {env['CUDA_VISIBLE_DEVICES']}" if env and "CUDA_VISIBLE_DEVICES" in env else ""
+        log.write(f"\n==== {time.strftime('%Y-%m-%d %H:%M:%S')} host {host}, {spec['threads']} thread(s){gpu}\n")
+        log.flush()
+        process = subprocess.Popen(list(command(spec)), stdout=log, stderr=subprocess.STDOUT,
+                                   env=_cell_env(spec["threads"], env), stdin=subprocess.DEVNULL)
+        if started is not None:
+            started(process)
+        try:
+            code = process.wait()
+        finally:  # an interrupted wait (the driver stopping) takes the cell down; its checkpoint stays
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    return {"returncode": code, "host": host, "wall_s": time.monotonic() - start}
+
+
+def _last_line(log: Path) -> str:
+    try:
+        lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return ""
+    return lines[-1].strip()[:300] if lines else ""
+
+
+def cell_outcome(cell: Cell, out: Path, result: Mapping[str, Any]) -> CellOutcome:
+    """What ``run_cell_process``'s result means for the cell, read from its folder and log."""
+    folder = out / "cells" / cell.name
+    log = folder / "log.txt"
+    returncode, host = result["returncode"], result.get("host", "")
+    if returncode == 0 and RunFolder(folder).finished:
+        return CellOutcome(cell.name, "finished", result["wall_s"], str(log), host=host)
+    if returncode == 0:
+        message = (f"the cell succeeded on {host or 'its worker'} but {folder} is not finished here: --out must "
+                   "be on a filesystem every worker shares")
+    elif returncode < 0:
+        message = f"killed by signal {-returncode}"
+    else:
+        message = _last_line(log) or f"exit status {returncode}"
+    return CellOutcome(cell.name, "failed", result["wall_s"], str(log), message, host)
+
+
+class LocalBackend:
+    """``workers`` cell processes at once, ``threads`` torch threads each; with several visible
+    GPUs, the k-th worker slot's cells see GPU k mod count."""
+
+    def __init__(self, workers: int = 1, threads: int | None = None, *, command: CellCommand = cell_command) -> None:
+        if workers < 1:
+            raise ConfigError(f"Invalid --workers: {workers} (must be ≥ 1)")
+        if threads is not None and threads < 1:
+            raise ConfigError(f"Invalid --threads: {threads} (must be ≥ 1)")
+        self.workers = workers
+        self.threads = threads or max(1, (os.cpu_count() or 1) // workers)
+        self.command = command
+
+    def describe(self) -> str:
+        return f"{self.workers} local worker(s), {self.threads} thread(s) each"
+
+    def run(self, cells: list[Cell], out: Path, report: Report) -> None:
+        gpus = _visible_gpus()
+        slots: queue.Queue[int] = queue.Queue()
+        for slot in range(self.workers):
+            slots.put(slot)
+        live: set[subprocess.Popen] = set()
+        lock = threading.Lock()
+
+        def started(process: subprocess.Popen) -> None:
+            with lock:
+                live.add(process)
+
+        def run_one(cell: Cell) -> dict[str, Any]:
+            slot = slots.get()
+            try:
+                env = {"CUDA_VISIBLE_DEVICES": gpus[slot % len(gpus)]} if len(gpus) > 1 else None
+                return run_cell_process(cell_spec(cell, out, self.threads), env, command=self.command, started=started)
+            finally:
+                slots.put(slot)
+
+        pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="cell")
+        futures = {pool.submit(run_one, cell): cell for cell in cells}
+        try:
+            for future in as_completed(futures):
+                report(cell_outcome(futures[future], out, future.result()))
+        finally:  # a stopped driver (Ctrl-C, an error in report) takes its cells down with it
+            pool.shutdown(wait=False, cancel_futures=True)
+            with lock:
+                for process in live:
+                    if process.poll() is None:
+                        process.kill()
+            pool.shutdown(wait=True)
+
+
+def _visible_gpus() -> list[str]:
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return [g for g in visible.split(",") if g.strip()]
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
+class RayBackend:
+    """One Ray task per cell, requesting ``cpus`` CPUs and ``gpus`` GPUs; the task runs the cell
+    in a process of its own, so a worker's lost task resumes from the cell's checkpoint."""
+
+    def __init__(self, address: str | None = None, cpus: int | None = None, gpus: float = 0.0, *,
+                 command: CellCommand = cell_command) -> None:
+        if cpus is not None and cpus < 1:
+            raise ConfigError(f"Invalid --threads: {cpus} (must be ≥ 1)")
+        self.address = address or os.environ.get("RAY_ADDRESS") or None
+        self.cpus, self.gpus, self.command = cpus or 1, gpus, command
+
+    def describe(self) -> str:
+        return (f"Ray ({self.address or 'a local instance'}), {self.cpus} CPU(s)"
+                f"{f', {self.gpus} GPU(s)' if self.gpus else ''} per cell")
+
+    def run(self, cells: list[Cell], out: Path, report: Report) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("--backend ray needs Ray: pip install 'reptile-opt[ray]'") from None
+        started = not ray.is_initialized()
+        if started:
+            ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=2)(run_cell_process)
+        pending = {task.remote(cell_spec(cell, out, self.cpus), command=self.command): cell for cell in cells}
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    cell = pending.pop(ref)
+                    try:
+                        outcome = cell_outcome(cell, out, ray.get(ref))
+                    except Exception as error:  # the task itself was lost (node died, retries spent)
+                        outcome = CellOutcome(cell.name, "failed", 0.0, str(out / "cells" / cell.name / "log.txt"),
+                                              f"Ray task failed: {str(error).splitlines()[0]}")
+                    report(outcome)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            if started:
+                ray.shutdown()
+
+
+Backend = LocalBackend | RayBackend

@@ -1,0 +1,57 @@
+"""Collection: the finished cells of a grid, read from their run folders, and ``results.csv``."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from ..files import atomic_write
+from ..training.run_folder import RunFolder
+from .schema import Cell, Grid
+
+__all__ = ["RESULT_COLUMNS", "METRIC_COLUMNS", "EXTRA_COLUMNS", "cell_folder", "holds_cell", "finished_results",
+           "write_results_csv"]
+
+RESULT_COLUMNS = ("recipe", "encoder", "train", "test", "seed")
+METRIC_COLUMNS = ("mae", "abs_rel", "rmse", "delta1", "delta2", "delta3", "sq_rel", "rmse_log", "error_var",
+                  "images")
+EXTRA_COLUMNS = ("protocol", "method", "label", "cell")
+
+
+def cell_folder(grid_out: Path, cell: Cell) -> RunFolder:
+    return RunFolder(grid_out / "cells" / cell.name)
+
+
+def holds_cell(cell: Cell, out: Path) -> bool:
+    """Whether the cell's folder was trained with the cell's config (not an edited grid's)."""
+    return cell_folder(out, cell).holds(cell.recipe().config)
+
+
+def finished_results(grid: Grid, out: Path) -> list[tuple[Cell, dict[str, dict]]]:
+    """(cell, results.json) of every finished cell trained with its config, in the grid's order."""
+    found = []
+    for cell in grid.cells:
+        folder = cell_folder(out, cell)
+        if folder.finished and holds_cell(cell, out):
+            found.append((cell, folder.read_results()))
+    return found
+
+
+def write_results_csv(grid: Grid, out: Path) -> Path:
+    """A row per finished cell × test set: recipe, encoder, train, test, seed, the metrics, then
+    protocol, method id, method label and cell folder."""
+    rows = []
+    for cell, results in finished_results(grid, out):
+        for test in grid.test:
+            metrics = results.get(test, {})
+            rows.append([cell.method.recipe, cell.encoder, cell.train, test, cell.seed,
+                         *(metrics.get(k, "") for k in METRIC_COLUMNS),
+                         metrics.get("protocol", ""), cell.method.id, cell.method.label, cell.name])
+
+    def write(path: Path) -> None:
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow([*RESULT_COLUMNS, *METRIC_COLUMNS, *EXTRA_COLUMNS])
+            writer.writerows(rows)
+
+    return atomic_write(out / "results.csv", write)

@@ -1,0 +1,83 @@
+"""``report.html`` of a grid: its tables, loss curves, MAML against Reptile, depth panels."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+
+from ..metrics import median_scaled
+from ..protocols import predict, protocol_for
+from ..report import depth_panels_figure, loss_curves_figure, meta_curves_figure, write_html_report
+from ..training import build_model, create_test_dataset, load_weights, run_weights
+from .collect import cell_folder, finished_results
+from .schema import TREATED_RECIPES, Cell, Grid
+from .status import read_status
+from .tables import COMPARISON_NOTE, grid_tables
+
+__all__ = ["depth_panels", "write_report"]
+
+
+def depth_panels(cells: Mapping[str, Cell], out: Path, test: str, count: int):
+    """A depth-panels figure of ``count`` images of ``test``: each labelled cell's prediction,
+    median-scaled where the (train, test) protocol scores it so; and the caption's word for it."""
+    first = next(iter(cells.values()))
+    config = first.recipe().config
+    protocol = protocol_for(first.train, test)
+    test_set = create_test_dataset(config, test)
+    count = min(count, len(test_set))
+    items = [test_set[i * (len(test_set) // count)] for i in range(count)]
+    images, gts, valid = (torch.stack([item[k] for item in items]) for k in ("image", "depth", "valid"))
+    predictions = {}
+    for label, cell in cells.items():
+        cell_config = cell.recipe().config
+        model = load_weights(build_model(cell_config), run_weights(cell_folder(out, cell).path))
+        prediction = predict(model, images, tuple(cell_config.data.size))
+        if protocol.median_scale:
+            prediction = median_scaled(prediction, gts, valid, cap=protocol.cap)
+        predictions[label.replace(", ", ",\n")] = prediction
+    shown = "median-scaled, as the zero-shot protocol scores them" if protocol.median_scale else "raw"
+    return depth_panels_figure(images, gts, valid, predictions, cap=protocol.cap), shown
+
+
+def write_report(grid: Grid, out: Path) -> Path:
+    """``report.html``: tables, loss curves per (encoder, train), MAML vs Reptile, depth panels."""
+    results = finished_results(grid, out)
+    finished = {c.name for c, _ in results}
+    failed = [s for name, s in read_status(out).items() if s.get("status") == "failed" and name not in finished]
+    sections: list[tuple[str, str, object]] = [
+        ("Grid", f"{grid.description} {len(finished)} of {len(grid.cells)} cells finished; methods: "
+                 f"{', '.join(m.label for m in grid.methods)}; test sets: {', '.join(grid.test)}.", None)]
+    if failed:
+        sections.append(("Failed cells", "; ".join(f"{s['cell']}: {s['message']} (log {s['log']})" for s in failed),
+                         None))
+    for _, heading, table in grid_tables(grid, out):
+        sections.append((heading, f"mean ± std over seeds; {COMPARISON_NOTE}", table))
+    groups = list(dict.fromkeys((c.encoder, c.train) for c, _ in results))
+    # One cell per method and group: the lowest seed's (cells are ordered seeds first).
+    firsts = {group: {} for group in groups}
+    for cell, _ in results:
+        firsts[(cell.encoder, cell.train)].setdefault(cell.method.label, cell)
+    for (encoder, train), cells in firsts.items():
+        curves = {label: cell_folder(out, cell).read_metrics() for label, cell in cells.items()}
+        sections.append((f"Training loss: {encoder} on {train}", "one seed per method (the lowest); meta stage: "
+                         "mean loss of the L inner steps per meta-iteration", loss_curves_figure(curves)))
+    if any(m.recipe == "maml" for m in grid.methods) and any(m.recipe in TREATED_RECIPES for m in grid.methods):
+        for encoder, train in groups:
+            meta_curves = {m.label: [cell_folder(out, c).read_metrics() for c, _ in results
+                                     if c.method.id == m.id and (c.encoder, c.train) == (encoder, train)]
+                           for m in grid.methods if m.recipe in ("maml", *TREATED_RECIPES)}
+            meta_curves = {k: v for k, v in meta_curves.items() if v}
+            if meta_curves:
+                sections.append((f"MAML vs Reptile (Fig. 4): {encoder} on {train}",
+                                 "loss_first: the meta parameters' loss on each new batch before the inner steps; "
+                                 "loss_last: after them (Reptile: the same batch; first-order MAML: its support half)",
+                                 meta_curves_figure(meta_curves, ("loss_first", "loss_last"))))
+    if grid.panels >= 1:
+        for (encoder, train), cells in firsts.items():
+            test = next((t for t in grid.test if t != train), grid.test[0])  # a zero-shot set where there is one
+            figure, shown = depth_panels(cells, out, test, grid.panels)
+            sections.append((f"Depth on {test}: {encoder} trained on {train}",
+                             f"one seed per method (the lowest); predictions {shown}", figure))
+    return write_html_report(out / "report.html", f"Ablation: {grid.name}", sections)

@@ -1,0 +1,104 @@
+"""The driver: run a grid's unfinished cells on a backend, then collect the outputs."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..recipes.config import ConfigError
+from .backends import CellCommand, CellOutcome, LocalBackend, RayBackend, cell_command
+from .collect import cell_folder, holds_cell, write_results_csv
+from .report import write_report
+from .schema import Grid
+from .status import write_grid_copy, write_status
+from .tables import write_tables
+
+__all__ = ["AblationResult", "MAX_EXIT_STATUS", "run_grid", "collect"]
+
+logger = logging.getLogger(__name__)
+MAX_EXIT_STATUS = 100
+
+
+@dataclass
+class AblationResult:
+    out: Path
+    outcomes: list[CellOutcome]
+
+    @property
+    def failed(self) -> list[CellOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    @property
+    def exit_status(self) -> int:
+        return min(len(self.failed), MAX_EXIT_STATUS)
+
+
+def collect(grid: Grid, out: str | os.PathLike, *, report_html: bool = True) -> list[Path]:
+    """Write results.csv, tables.md (and report.html) from the finished cells under ``out``."""
+    out = Path(out)
+    paths = [write_results_csv(grid, out), write_tables(grid, out)]
+    if report_html:
+        paths.append(write_report(grid, out))
+    return paths
+
+
+def run_grid(grid: Grid, out: str | os.PathLike, *, workers: int = 1, backend: str = "local",
+             ray_address: str | None = None, threads: int | None = None, gpus_per_cell: float = 0.0,
+             log: Callable[[str], None] | None = None, report_html: bool = True, outputs: bool = True,
+             command: CellCommand = cell_command) -> AblationResult:
+    """Run the grid's unfinished cells, then collect every finished one into the outputs.
+
+    ``log`` receives the progress lines (default: this module's logger, at INFO); ``outputs=False``
+    writes status.json only (the caller renders its own tables); ``command`` builds a cell's
+    command line from its spec (``python -m depth_recipes.ablate.cell SPEC``).
+    """
+    if backend == "local":
+        runner = LocalBackend(workers, threads, command=command)
+    elif backend == "ray":
+        runner = RayBackend(ray_address, threads, gpus_per_cell, command=command)
+    else:
+        raise ConfigError(f"Invalid --backend: {backend!r} (valid: local, ray)")
+    say = log or logger.info
+    out = Path(out)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    write_grid_copy(grid, out)
+    finished = [c for c in grid.cells if cell_folder(out, c).finished]
+    done = [c for c in finished if holds_cell(c, out)]
+    todo = [c for c in grid.cells if c not in finished]
+    outcomes = [CellOutcome(c.name, "skipped", log=str(cell_folder(out, c).path / "log.txt")) for c in done]
+    outcomes += [CellOutcome(c.name, "failed", log=str(cell_folder(out, c).path / "log.txt"), message=(
+        f"{cell_folder(out, c).path} is finished with another config (was the grid edited?); use a new --out "
+        "or give the changed method a new id")) for c in finished if c not in done]
+    say(f"ablate {grid.name}: {len(grid.cells)} cells, {len(done)} finished, {len(todo)} to run on "
+        f"{runner.describe()}")
+    new: list[CellOutcome] = []
+
+    def report(outcome: CellOutcome) -> None:
+        new.append(outcome)
+        position = f"[{len(done) + len(new):>3}/{len(grid.cells)}]"
+        if outcome.status == "finished":
+            say(f"{position} finished {outcome.cell} in {outcome.wall_s:.0f} s")
+        else:
+            say(f"{position} FAILED {outcome.cell} ({outcome.message}); log: {outcome.log}")
+        write_status(out, outcomes + new)
+        if outputs:
+            collect(grid, out, report_html=False)
+
+    if todo:
+        runner.run(todo, out, report)
+    outcomes += new
+    write_status(out, outcomes)
+    if outputs:
+        collect(grid, out, report_html=report_html)
+    result = AblationResult(out, outcomes)
+    if result.failed:
+        say(f"{len(result.failed)} cell(s) failed:")
+        for outcome in result.failed:
+            say(f"  {outcome.cell}: {outcome.message} (log: {outcome.log})")
+    if outputs:
+        say(f"results: {out / 'results.csv'}; tables: {out / 'tables.md'}" + (
+            f"; report: {out / 'report.html'}" if report_html else ""))
+    return result
