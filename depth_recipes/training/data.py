@@ -15,8 +15,9 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
 from ..data import create_dataset
+from ..data.io import DatasetFileError
 from ..data.transforms import Resize
-from ..recipes.config import RecipeConfig
+from ..recipes.config import ConfigError, RecipeConfig
 
 __all__ = ["BATCH_KEYS", "collate", "create_train_dataset", "create_test_dataset", "median_depth", "EpochOrder",
            "epoch_loader"]
@@ -43,22 +44,33 @@ def _limit(dataset: Dataset, limit: int | None) -> Dataset:
     return torch.utils.data.Subset(dataset, range(limit))
 
 
+def _create(name: str, split: str, kwargs: dict[str, Any]) -> Dataset:
+    """``create_dataset``, its complaints about the config's options (``data.options``, a missing
+    ``root``) as a ConfigError; a dataset file that cannot be read stays a DatasetFileError."""
+    try:
+        return create_dataset(name, split, **kwargs)
+    except DatasetFileError:
+        raise
+    except (TypeError, ValueError) as error:  # TypeError: an option the loader does not take
+        raise ConfigError(f"Dataset {name} ({split}): {str(error).splitlines()[0]}") from error
+
+
 def create_train_dataset(config: RecipeConfig) -> Dataset:
     name = config.data.train
     kwargs = _dataset_kwargs(config, name)
     if not name.startswith("synthetic/"):
         kwargs.setdefault("transform", Resize(tuple(config.data.size)))
     if name == "hypersim":  # the paper's ~67K training images are Hypersim's train + val partitions
-        dataset: Dataset = ConcatDataset([create_dataset(name, split, **kwargs) for split in ("train", "val")])
+        dataset: Dataset = ConcatDataset([_create(name, split, kwargs) for split in ("train", "val")])
     else:
-        dataset = create_dataset(name, "train", **kwargs)
+        dataset = _create(name, "train", kwargs)
     return _limit(dataset, config.data.train_limit)
 
 
 def create_test_dataset(config: RecipeConfig, name: str) -> Dataset:
     # Real test sets keep their native resolution: the prediction is resized to the ground truth.
     split = config.data.test_split
-    return _limit(create_dataset(name, split, **_dataset_kwargs(config, name)), config.data.test_limit)
+    return _limit(_create(name, split, _dataset_kwargs(config, name)), config.data.test_limit)
 
 
 def median_depth(dataset: Dataset, samples: int = 256) -> float:

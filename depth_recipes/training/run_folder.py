@@ -23,7 +23,11 @@ from torch import nn
 from ..files import atomic_write, atomic_write_text
 from ..recipes.config import ConfigError, RecipeConfig, config_to_yaml, load_config
 
-__all__ = ["RunFolder", "load_weights", "run_weights"]
+__all__ = ["RunFolder", "WeightsFileError", "load_weights", "run_weights"]
+
+
+class WeightsFileError(ValueError):
+    """A weights file that cannot be loaded into the model (truncated, foreign, another encoder's)."""
 
 
 class RunFolder:
@@ -116,7 +120,7 @@ def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
             state = state.get("model", state) if isinstance(state, dict) else state
         model.load_state_dict(state)
     except Exception as error:  # truncated, foreign, or another encoder's weights
-        raise ValueError(f"Could not load weights from {path}: {str(error).splitlines()[0]}") from None
+        raise WeightsFileError(f"Could not load weights from {path}: {str(error).splitlines()[0]}") from None
     return model
 
 
