@@ -1,18 +1,35 @@
 """``depth-recipes``: list, show, run, eval, ablate, demo and export-pointcloud (``python -m depth_recipes``).
 
-Bad input (an unknown recipe, key or dataset, a value of the wrong type, a run folder of
-another recipe, a missing file) exits with status 2 and one line naming the valid choices.
+Expected errors (an unknown recipe, key or dataset, a value of the wrong type, a run folder of
+another recipe, a missing or unreadable file: :data:`EXPECTED_ERRORS`) exit with status 2 and
+one line naming the valid choices; anything else is a bug and raises with its traceback.
+Progress lines of the library (``logging``, INFO) go to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["main"]
+from .ablate import collect, load_grid, run_grid
+from .data.io import DatasetFileError
+from .demo import DemoError, run_demo
+from .geometry import backproject, write_ply
+from .protocols import evaluate_all, predict
+from .recipes import create_recipe, list_recipes, recipe_description
+from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
+from .report import metrics_table
+from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights
+from .training.run_folder import WeightsFileError
+
+__all__ = ["main", "EXPECTED_ERRORS"]
+
+# Errors of the user's input, answered in one line; FileNotFoundError: a weights file, a dataset root.
+EXPECTED_ERRORS = (ConfigError, DatasetFileError, WeightsFileError, DemoError, FileNotFoundError)
 
 EPILOG_OVERRIDES = ("overrides are dotted key=value pairs, values parsed as YAML, e.g. "
                     "model.encoder=resnet18 data.size=[64,64] data.test=[synthetic/va,synthetic/nyu]; "
@@ -71,10 +88,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def _model_config(run: str, overrides: Sequence[str], data: str):
     """(config, weights path) of a run folder or a weights file, ``data`` as its test set."""
-    from .recipes import create_recipe
-    from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
-    from .train import RunFolder, run_weights
-
     path = Path(run)
     if path.is_dir():
         folder = RunFolder(path)
@@ -92,16 +105,12 @@ def _model_config(run: str, overrides: Sequence[str], data: str):
 
 
 def _print_metrics(results: dict) -> None:
-    from .report import metrics_table
-
     for name, metrics in results.items():
         print(f"{name} ({metrics.get('protocol', '')}):")
         print(metrics_table({"": [metrics]}))
 
 
 def _dispatch(args: argparse.Namespace) -> int:
-    from .recipes import create_recipe, list_recipes, recipe_description
-
     if args.command == "list":
         width = max(map(len, list_recipes()))
         for name in list_recipes():
@@ -109,8 +118,6 @@ def _dispatch(args: argparse.Namespace) -> int:
     elif args.command == "show":
         print(create_recipe(args.recipe, config_file=args.config, overrides=args.overrides).to_yaml(), end="")
     elif args.command == "run":
-        from .train import RunFolder
-
         recipe = create_recipe(args.recipe, config_file=args.config, overrides=args.overrides)
         folder = RunFolder(args.out)
         if folder.finished:
@@ -119,15 +126,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         _print_metrics(results)
         print(f"run folder: {args.out} (results.json, model.safetensors, metrics.jsonl)")
     elif args.command == "eval":
-        from .protocols import evaluate_all
-        from .train import build_model, load_weights
-
         config, weights = _model_config(args.run, args.overrides, args.data)
         results = evaluate_all(load_weights(build_model(config), weights), config)
         print(json.dumps(results, indent=2)) if args.json else _print_metrics(results)
     elif args.command == "ablate":
-        from .ablate import collect, load_grid, run_grid
-
         grid = load_grid(args.grid)
         if args.collect:
             print("\n".join(map(str, collect(grid, args.out))))
@@ -140,8 +142,6 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(f"depth-recipes ablate: interrupted; the same command resumes {args.out}", file=sys.stderr)
             return 130
     elif args.command == "demo":
-        from .demo import run_demo
-
         print(run_demo(args.out))
         print(f"\nreport: {Path(args.out) / 'report.html'}; tables: {Path(args.out) / 'tables.md'}")
     elif args.command == "export-pointcloud":
@@ -150,15 +150,9 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 
 def _export_pointcloud(args: argparse.Namespace) -> None:
-    from .geometry import backproject, write_ply
-    from .protocols import predict
-    from .train import build_model, create_test_dataset, load_weights
-
     config, weights = _model_config(args.run, args.overrides, args.data)
     dataset = create_test_dataset(config, args.data)
     if not 0 <= args.index < len(dataset):
-        from .recipes.config import ConfigError
-
         raise ConfigError(f"Invalid --index {args.index}: {args.data} has {len(dataset)} test images")
     item = dataset[args.index]
     depth = predict(load_weights(build_model(config), weights), item["image"][None], tuple(config.data.size))[0]
@@ -176,12 +170,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if extra:
         args.overrides = [*args.overrides, *extra]
+    _log_to_stderr()
     try:
         return _dispatch(args)
-    except (ValueError, FileNotFoundError, KeyError) as error:  # ConfigError is a ValueError
+    except EXPECTED_ERRORS as error:
         message = str(error).strip("'\"").splitlines()[0] if str(error) else type(error).__name__
         print(f"depth-recipes {args.command}: error: {message}", file=sys.stderr)
         return 2
+
+
+def _log_to_stderr() -> None:
+    """The package's INFO lines (ablate progress) as plain lines on stderr, once per process."""
+    package = logging.getLogger("depth_recipes")
+    if not any(isinstance(h, _StderrLines) for h in package.handlers):
+        package.addHandler(_StderrLines())
+        package.setLevel(logging.INFO)
+
+
+class _StderrLines(logging.Handler):
+    """A record's message on the current ``sys.stderr`` (looked up per record, as print does)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        print(record.getMessage(), file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":
