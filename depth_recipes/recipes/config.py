@@ -20,7 +20,7 @@ __all__ = ["ModelConfig", "DataConfig", "MetaConfig", "StageConfig", "GradAccumC
            "DistributedConfig", "RecipeConfig", "ConfigError", "PRESETS", "build_config", "config_to_yaml",
            "load_config", "flat_keys", "flatten_overrides", "dataset_cap", "parse_overrides"]
 
-PRESETS = ("paper", "authors")
+PRESETS = ("paper", "authors", "bench")
 OPTIMIZERS = ("adamw", "adam", "sgd")
 SCHEDULES = ("constant", "cosine")
 # Evaluation caps (../shared/DATASETS.md): Hypersim intra-dataset 20 m, everything else 10 m.
@@ -132,6 +132,30 @@ AUTHORS_PRESET = {
 }
 
 
+# The embedded benchmark's protocol (docs/results.md): random-init encoders on a 2-core CPU, fixed
+# before any reported run by pilots on the synthetic "val" split. 2,048 HM3D-stand-in images at
+# 48 × 48 (256 rooms × 8 views; supersampled), DSL for BENCH_EPOCHS epochs of AdamW 1e-3 with a
+# cosine schedule, a meta stage of one epoch (K = 8, L = 4) at the piloted α, zero-shot tests on
+# VA, NYU and Replica and the intra-dataset HM3D test, 240 images each.
+BENCH_EPOCHS = 3
+BENCH_INNER_LR = 1e-2
+BENCH_PRESET = {
+    "data.train": "synthetic/hm3d", "data.size": [48, 48], "data.train_limit": 2048,
+    "data.test": ["synthetic/hm3d", "synthetic/va", "synthetic/nyu", "synthetic/replica"], "data.test_limit": 240,
+    "data.options": {"synthetic/hm3d": {"views_per_environment": 8}, "synthetic/hypersim": {"views_per_environment": 8},
+                     "synthetic/replica": {"views_per_environment": 60},  # 4 test rooms: 240 views
+                     "synthetic/va": {"views_per_environment": 8},  # 30 rooms
+                     "synthetic/nyu": {"views_per_environment": 4}},  # 60 rooms
+    "model.encoder": "resnet18",
+    "train.lr": 1e-3, "train.schedule": "cosine", "train.epochs": BENCH_EPOCHS, "train.batch_size": 8,
+    "meta.epochs": 1, "meta.batch_size": 8, "meta.inner_lr": BENCH_INNER_LR,
+    "pretrain.epochs": 1, "pretrain.batch_size": 8, "grad_accum.epochs": 1,
+    "checkpoint_every": 256,
+}
+# Recipe-specific values of the bench preset: meta_only meta-learns for as many epochs as DSL.
+BENCH_RECIPE = {"meta_only": {"meta.epochs": BENCH_EPOCHS}}
+
+
 def flat_keys(node: Any = None, prefix: str = "") -> list[str]:
     """Every dotted key of a RecipeConfig (``data.options`` entries aside)."""
     node = asdict(RecipeConfig()) if node is None else node
@@ -240,6 +264,8 @@ def _derive(config: RecipeConfig) -> RecipeConfig:
         config.meta.inner_lr = 5e-4 if "convnext" in config.model.encoder else 1e-3
     if config.grad_accum.lr is None:
         config.grad_accum.lr = 3e-4 * config.grad_accum.steps
+    if config.preset == "bench" and config.model.layer_scale_init is None and "convnext" in config.model.encoder:
+        config.model.layer_scale_init = 1.0  # timm's 1e-6 starts every block switched off
     return config
 
 
@@ -261,6 +287,8 @@ def build_config(recipe: str, defaults: Mapping[str, Any] | None = None,
     config = _merge(config, dict(defaults or {}))
     if preset == "authors":
         config = _merge(config, AUTHORS_PRESET)
+    if preset == "bench":
+        config = _merge(config, {**BENCH_PRESET, **BENCH_RECIPE.get(recipe, {})})
     config = _merge(config, user)
     resolved = OmegaConf.to_object(config)
     _check(resolved)

@@ -1,0 +1,18 @@
+# Fig. 4 on the benchmark protocol: first-order MAML prior learning (support/query halves of each
+# batch) against Reptile (meta_init), both followed by the same DSL; their meta-stage loss curves
+# are in report.html.
+#
+#   depth-recipes ablate examples/grids/bench_fig4.yaml --out docs/grids/bench_fig4 --workers 2
+name: "Fig. 4 (bench protocol): first-order MAML vs Reptile"
+recipes:
+  - {name: supervised, id: dsl, label: DSL}
+  - {name: maml, label: "first-order MAML, then DSL"}
+  - {name: meta_init, label: "Reptile (Algorithm 1)"}
+encoders: [resnet18]
+train: [synthetic/hm3d]
+test: [synthetic/va, synthetic/nyu]
+seeds: [0, 1, 2, 3, 4]
+compare:
+  - {treated: meta_init, baselines: [dsl, maml]}
+overrides:
+  preset: bench
