@@ -3,9 +3,10 @@
 from .accumulation import GradientAccumulation
 from .errors import NonFiniteError
 from .fomaml import FirstOrderMAML
+from .meta import LerpSGD
 from .reptile import ReptileOptimizer
 from .tasks import FineGrainedTasks
 
-__all__ = ["ReptileOptimizer", "FineGrainedTasks", "GradientAccumulation", "NonFiniteError",
+__all__ = ["ReptileOptimizer", "FineGrainedTasks", "GradientAccumulation", "LerpSGD", "NonFiniteError",
            "FirstOrderMAML"]
 __version__ = "0.1.0"

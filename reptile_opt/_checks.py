@@ -7,8 +7,10 @@ import numbers
 
 import torch
 from torch import Tensor
+from torch.optim import Optimizer
 
-__all__ = ["check_bool", "check_choice", "check_count", "check_rate"]
+__all__ = ["check_bool", "check_built_meta_optimizer", "check_choice", "check_count",
+           "check_meta_optimizer_factory", "check_rate"]
 
 
 def check_count(name: str, value: object) -> int:
@@ -49,3 +51,30 @@ def check_choice(name: str, value: object, choices: tuple) -> None:
     if not isinstance(value, str) or value not in choices:
         raise ValueError(f"Invalid {name}: {value!r} (expected one of {choices})")
 
+
+
+def check_meta_optimizer_factory(factory: object) -> None:
+    """``meta_optimizer=``: None or a factory ``params -> Optimizer`` (not an optimizer instance)."""
+    if isinstance(factory, Optimizer):
+        raise TypeError(
+            f"Invalid meta_optimizer: got an optimizer instance ({type(factory).__name__}); "
+            "pass a factory params -> Optimizer, e.g. functools.partial(torch.optim.Adam, lr=1e-3), "
+            "which is called on the meta weights"
+        )
+    if factory is not None and not callable(factory):
+        raise TypeError(f"Invalid meta_optimizer: {factory!r} is not callable")
+
+
+def check_built_meta_optimizer(meta: object, groups: list[dict]) -> Optimizer:
+    """What the factory returned: an Optimizer over exactly the param groups it was given."""
+    if not isinstance(meta, Optimizer):
+        raise TypeError(
+            f"Invalid meta_optimizer: the factory returned {type(meta).__name__}, not a torch.optim.Optimizer"
+        )
+    if [[id(p) for p in g["params"]] for g in meta.param_groups] != \
+            [[id(p) for p in g["params"]] for g in groups]:
+        raise ValueError(
+            "Invalid meta_optimizer: the factory must build the optimizer over the param groups it "
+            "is given (the meta weights), unchanged"
+        )
+    return meta

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
-import torch
 from torch.optim import Optimizer
 
-__all__ = ["WrappedOptimizer", "check_inner"]
+from ._compile import eager, install_compile_support
+
+__all__ = ["WrappedOptimizer", "check_inner", "wrapped_chain"]
 
 
 def check_inner(inner: object) -> None:
@@ -15,6 +17,15 @@ def check_inner(inner: object) -> None:
         raise TypeError(
             f"Invalid inner optimizer: expected a torch.optim.Optimizer, got {type(inner).__name__}"
         )
+
+
+def wrapped_chain(optimizer: Optimizer) -> Iterator[Optimizer]:
+    """``optimizer``, the optimizer it wraps, the one that wraps, ... down to a plain one."""
+    while True:
+        yield optimizer
+        if not isinstance(optimizer, WrappedOptimizer):
+            return
+        optimizer = optimizer.inner
 
 
 class WrappedOptimizer(Optimizer):
@@ -28,6 +39,7 @@ class WrappedOptimizer(Optimizer):
 
     def __init__(self, inner: Optimizer) -> None:
         check_inner(inner)
+        install_compile_support(type(self))
         self.inner = inner
         super().__init__(inner.param_groups, inner.defaults)
         self.param_groups = inner.param_groups
@@ -42,7 +54,7 @@ class WrappedOptimizer(Optimizer):
     def zero_grad(self, set_to_none: bool = True) -> None:
         self.inner.zero_grad(set_to_none=set_to_none)
 
-    @torch.compiler.disable
+    @eager
     def state_dict(self) -> dict[str, Any]:
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
@@ -53,7 +65,7 @@ class WrappedOptimizer(Optimizer):
                 state_dict = result
         return state_dict
 
-    @torch.compiler.disable
+    @eager
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         state_dict = dict(state_dict)
         for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
@@ -75,9 +87,10 @@ class WrappedOptimizer(Optimizer):
             raise ValueError(f"Invalid {owner} state_dict: missing keys {missing}")
 
     def __getstate__(self) -> dict[str, Any]:
-        # All of it, not only Optimizer's three keys: the inner optimizer, slow weights and
+        # All of it, not only Optimizer's three keys: the inner optimizer, meta weights and
         # counters are this optimizer's state. Pickling keeps param_groups shared with inner's.
         return dict(self.__dict__)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        install_compile_support(type(self))  # unpickled in a process that built none yet
         super().__setstate__(state)  # restores hook dicts and re-patches step, as torch.optim does

@@ -15,7 +15,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from ._checks import check_count
-from ._wrapper import WrappedOptimizer, check_inner
+from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
 
 __all__ = ["GradientAccumulation"]
 
@@ -29,6 +29,11 @@ class GradientAccumulation(WrappedOptimizer):
 
     def __init__(self, inner: Optimizer, accumulation_steps: int) -> None:
         check_inner(inner)
+        if any(isinstance(o, GradientAccumulation) for o in wrapped_chain(inner)):
+            raise TypeError(
+                "Invalid inner optimizer: a GradientAccumulation cannot be nested in another; "
+                "wrap the plain inner optimizer once, with accumulation_steps the product"
+            )
         check_count("accumulation_steps", accumulation_steps)
         self.accumulation_steps = accumulation_steps
         self.micro_step_count = 0  # micro-batches accumulated in the current window

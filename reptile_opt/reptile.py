@@ -1,9 +1,10 @@
 """ReptileOptimizer: Reptile meta-learning as a wrapper around any torch.optim optimizer.
 
-Per meta-iteration, starting from the slow weights θ_meta, the wrapped (inner) optimizer takes
-L steps to θᴸ; then the meta optimizer takes one step on the slow weights with the
-pseudo-gradient θ_meta − θᴸ, and the model is put on the new slow weights. With the default
-meta optimizer, SGD(lr=β), that step is the interpolation
+Per meta-iteration, starting from the meta weights θ_meta, the wrapped (inner) optimizer takes
+L steps to the explored weights θᴸ; then the meta optimizer takes one step on the meta weights
+with the pseudo-gradient θ_meta − θᴸ, and the model is put on the new meta weights. With the
+default meta optimizer, ``LerpSGD(lr=β)`` (SGD on the pseudo-gradient), that step is the
+interpolation
 
 .. math::
     \\theta_{meta} \\leftarrow \\theta_{meta} + \\beta\\,(\\theta^L - \\theta_{meta}).
@@ -14,38 +15,44 @@ from __future__ import annotations
 import contextlib
 import numbers
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Iterator
-from itertools import chain
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
 from torch import Tensor
-from torch.optim import SGD, Optimizer
-from torch.optim.optimizer import (
-    _global_optimizer_post_hooks,
-    _global_optimizer_pre_hooks,
-)
-from torch.utils._foreach_utils import _has_foreach_support
+from torch.optim import Optimizer
 from torch.utils.hooks import RemovableHandle
 
-from ._checks import check_bool, check_choice, check_count, check_rate
-from ._wrapper import WrappedOptimizer, check_inner
+from ._checks import (
+    check_bool,
+    check_built_meta_optimizer,
+    check_choice,
+    check_count,
+    check_meta_optimizer_factory,
+    check_rate,
+)
+from ._compile import eager
+from ._tensors import (
+    Layout,
+    common_device_and_dtype,
+    copy_,
+    drop_non_finite_state,
+    layout,
+    meta_copy,
+    meta_dtype,
+    regroup,
+)
+from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
 from .distributed import all_reduce_mean, check_process_group
 from .errors import NonFiniteError
-from .functional import (
-    _multi_tensor_reptile_update,
-    _single_tensor_reptile_update,
-    all_finite,
-    default_foreach,
-    found_non_finite_,
-)
+from .functional import all_finite, found_non_finite_
+from .meta import LerpSGD, apply_meta_step, is_plain_sgd
 
 __all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
 
 MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 MetaStepHook = Callable[["ReptileOptimizer"], None]
 NONFINITE_POLICIES = ("raise", "skip")
-_HALF_DTYPES = (torch.float16, torch.bfloat16)
 
 
 class ReptileOptimizer(WrappedOptimizer):
@@ -56,29 +63,34 @@ class ReptileOptimizer(WrappedOptimizer):
             ``ReptileOptimizer``). Its ``param_groups`` are shared, so schedulers on this
             optimizer schedule α.
         inner_steps: L, the inner steps per meta-iteration (an int ≥ 1).
-        meta_lr: β ≥ 0 (finite), the lr of the default meta optimizer ``SGD(lr=meta_lr)``.
+        meta_lr: β ≥ 0 (finite), the lr of the default meta optimizer ``LerpSGD(lr=meta_lr)``.
+            The default 0.5 is the paper's β (timm's Lookahead defaults to 0.5 too). β = 1 with
+            ``reset_inner_state=False`` lands on θᴸ at every meta step, which makes the run the
+            inner optimizer's own trajectory (plain training, not Reptile); β = 0 never moves.
         meta_optimizer: a factory ``params -> Optimizer`` for the meta step, called with one
-            param group of slow weights per inner param group, e.g.
-            ``functools.partial(torch.optim.Adam, lr=1e-3)``. Default: ``SGD(lr=meta_lr)``.
+            param group of meta weights per inner param group, e.g.
+            ``functools.partial(torch.optim.Adam, lr=1e-3)``; it steps on the pseudo-gradient
+            θ_meta − θᴸ, set as ``.grad``. Default: ``LerpSGD(lr=meta_lr)``, the same SGD step
+            computed as a lerp without gradient buffers.
         reset_inner_state: clear the inner optimizer's state (momenta, Adam moments) after
             every meta step, so each meta-iteration starts the inner optimizer afresh.
         foreach: multi-tensor kernels in the meta step's lerp and copy; ``None`` (default)
-            uses them wherever the slow weights (one device, native tensors) take them, CPU
+            uses them wherever the meta weights (one device, native tensors) take them, CPU
             included, as ``torch.nn.utils.clip_grad_norm_`` does: the kernels work in place,
             and on CPU they save a Python dispatch per tensor.
         on_nonfinite: what a non-finite loss or explored weight does at the meta step:
             ``"raise"`` a ``NonFiniteError``, or ``"skip"`` the meta-iteration (optax's
             ``apply_if_finite``) and count it in ``skipped_meta_steps``. Either way the model
-            is put back on the untouched slow weights and inner optimizer state holding
+            is put back on the untouched meta weights and inner optimizer state holding
             non-finite values is dropped, so training can go on.
         check_finite: check the losses and explored weights at all: GradScaler's inf check
             (``torch._amp_foreach_non_finite_check_and_unscale_`` at scale 1, one multi-tensor
             pass) and one host sync per meta step. ``False`` makes the meta step the bare lerp.
         max_consecutive_skips: with ``"skip"``, this many meta-iterations in a row may be
             skipped; the next non-finite one raises.
-        master_weights: keep fp32 slow weights for fp16/bf16 parameters (mixed-precision
+        master_weights: keep fp32 meta weights for fp16/bf16 parameters (mixed-precision
             "master weights"): θᴸ is upcast at the meta step, so the pseudo-gradient, the meta
-            optimizer's state and the lerp are fp32, and the model gets the new slow weights
+            optimizer's state and the lerp are fp32, and the model gets the new meta weights
             rounded to its dtype. Without it a small β·(θᴸ − θ_meta) is lost to bf16's 8-bit
             mantissa. Other parameters are unaffected.
         process_group: ``None`` (default, "synced" mode) leaves communication to the loop:
@@ -95,14 +107,14 @@ class ReptileOptimizer(WrappedOptimizer):
     Call ``step()`` once per inner step; every ``inner_steps``-th call also does the meta step.
     Buffers (BatchNorm running statistics) are not meta-learned: they follow the inner
     trajectory. Parameters with ``requires_grad=False`` sit out the meta step: they are neither
-    interpolated nor reset, and their slow copy follows them.
+    interpolated nor reset, and their meta copy follows them.
     """
 
     def __init__(
         self,
         inner: Optimizer,
         inner_steps: int,
-        meta_lr: float = 1.0,
+        meta_lr: float = 0.5,
         *,
         meta_optimizer: MetaOptimizerFactory | None = None,
         reset_inner_state: bool = False,
@@ -114,21 +126,14 @@ class ReptileOptimizer(WrappedOptimizer):
         master_weights: bool = False,
     ) -> None:
         check_inner(inner)
-        if any(isinstance(o, ReptileOptimizer) for o in _wrapped_chain(inner)):
+        if any(isinstance(o, ReptileOptimizer) for o in wrapped_chain(inner)):
             raise TypeError(
                 "Invalid inner optimizer: a ReptileOptimizer cannot be nested in another; wrap "
                 "the plain inner optimizer once (one meta step per inner_steps inner steps)"
             )
         inner_steps = check_count("inner_steps", inner_steps)
         meta_lr = check_rate("meta_lr", meta_lr)
-        if isinstance(meta_optimizer, Optimizer):
-            raise TypeError(
-                f"Invalid meta_optimizer: got an optimizer instance ({type(meta_optimizer).__name__}); "
-                "pass a factory params -> Optimizer, e.g. "
-                "functools.partial(torch.optim.Adam, lr=1e-3), which is called on the slow weights"
-            )
-        if meta_optimizer is not None and not callable(meta_optimizer):
-            raise TypeError(f"Invalid meta_optimizer: {meta_optimizer!r} is not callable")
+        check_meta_optimizer_factory(meta_optimizer)
         check_bool("reset_inner_state", reset_inner_state)
         if foreach is not None:
             check_bool("foreach", foreach)
@@ -141,23 +146,12 @@ class ReptileOptimizer(WrappedOptimizer):
         if process_group is not None:
             check_process_group(process_group)
 
-        slow_groups = [_slow_copy(group["params"], master_weights) for group in inner.param_groups]
-        meta_param_groups = [{"params": slow} for slow in slow_groups]
+        meta_groups = [meta_copy(group["params"], master_weights) for group in inner.param_groups]
+        meta_param_groups = [{"params": weights} for weights in meta_groups]
         if meta_optimizer is None:
-            meta = SGD(meta_param_groups, lr=meta_lr)
+            meta = LerpSGD(meta_param_groups, lr=meta_lr, foreach=foreach)
         else:
-            meta = meta_optimizer(meta_param_groups)
-            if not isinstance(meta, Optimizer):
-                raise TypeError(
-                    f"Invalid meta_optimizer: the factory returned {type(meta).__name__}, "
-                    "not a torch.optim.Optimizer"
-                )
-            if [[id(p) for p in g["params"]] for g in meta.param_groups] != \
-                    [[id(s) for s in slow] for slow in slow_groups]:
-                raise ValueError(
-                    "Invalid meta_optimizer: the factory must build the optimizer over the param "
-                    "groups it is given (the slow weights), unchanged"
-                )
+            meta = check_built_meta_optimizer(meta_optimizer(meta_param_groups), meta_param_groups)
 
         self.inner_steps = inner_steps
         self.reset_inner_state = reset_inner_state
@@ -168,10 +162,10 @@ class ReptileOptimizer(WrappedOptimizer):
         self.process_group = process_group
         self.master_weights = master_weights
         self.meta_optimizer = meta
-        self._slow_groups = slow_groups
-        # The slow weights' common (device, dtype) or None, and whether foreach kernels take
-        # them: None until _follow_params next looks (only this class moves them).
-        self._slow_layout: tuple[tuple[torch.device, torch.dtype] | None, bool] | None = None
+        self._meta_groups = meta_groups
+        # The meta weights' layout, or None until _follow_params next looks (only this class
+        # moves them).
+        self._meta_layout: Layout | None = None
         self.inner_step_count = 0
         self.meta_step_count = 0
         self.skipped_meta_steps = 0
@@ -183,14 +177,14 @@ class ReptileOptimizer(WrappedOptimizer):
         super().__init__(inner)
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
-        """Add a param group to the inner optimizer, with its slow weights in a new meta group."""
+        """Add a param group to the inner optimizer, with its meta weights in a new meta group."""
         super().add_param_group(param_group)
         self._adopt_new_groups()
 
     def meta_parameters(self) -> Iterator[Tensor]:
-        """The slow weights θ_meta, in the order of the inner optimizer's parameters."""
-        for slow in self._slow_groups:
-            yield from slow
+        """The meta weights θ_meta, in the order of the inner optimizer's parameters."""
+        for weights in self._meta_groups:
+            yield from weights
 
     def register_meta_step_pre_hook(self, hook: MetaStepHook) -> RemovableHandle:
         """Call ``hook(self)`` before each meta step (before the finiteness check)."""
@@ -199,14 +193,18 @@ class ReptileOptimizer(WrappedOptimizer):
         return handle
 
     def register_meta_step_post_hook(self, hook: MetaStepHook) -> RemovableHandle:
-        """Call ``hook(self)`` after each meta step taken (not after a skipped one)."""
+        """Call ``hook(self)`` after each meta step taken (not after a skipped one).
+
+        The place to step a scheduler of β once per meta step:
+        ``opt.register_meta_step_post_hook(lambda opt: beta_scheduler.step())``.
+        """
         handle = RemovableHandle(self._meta_step_post_hooks)
         self._meta_step_post_hooks[handle.id] = hook
         return handle
 
     @contextlib.contextmanager
     def swap_meta_weights(self) -> Iterator[None]:
-        """Put the model on the slow weights θ_meta for the ``with`` block, then back, exactly.
+        """Put the model on the meta weights θ_meta for the ``with`` block, then back, exactly.
 
         For evaluating (or saving) the meta weights in the middle of a meta-iteration without
         ending it: ``with opt.swap_meta_weights(): evaluate(model)``. On leaving the block,
@@ -221,12 +219,12 @@ class ReptileOptimizer(WrappedOptimizer):
         with torch.no_grad():
             self._adopt_new_groups()
             self._follow_params()
-            fast_groups, slow_groups, _, _ = self._split_frozen()
-            explored = [p for group in fast_groups for p in group]
-            slow_flat = [s for group in slow_groups for s in group]
+            explored_groups, meta_groups, _, _ = self._split_frozen()
+            explored = [p for group in explored_groups for p in group]
+            meta_flat = [m for group in meta_groups for m in group]
             saved = [p.detach().clone(memory_format=torch.preserve_format) for p in explored]
             foreach = self.foreach is not False  # _foreach_copy_ takes mixed devices and dtypes too
-            _copy(explored, slow_flat, foreach)
+            copy_(explored, meta_flat, foreach)
 
         def refuse(*_: Any) -> None:
             raise RuntimeError(
@@ -242,7 +240,7 @@ class ReptileOptimizer(WrappedOptimizer):
             for handle in handles:
                 handle.remove()
             with torch.no_grad():
-                _copy(explored, saved, foreach)
+                copy_(explored, saved, foreach)
 
     def step(self, closure: Callable[[], Tensor] | None = None) -> Tensor | None:
         """One inner step; after every ``inner_steps``-th one, the meta step too.
@@ -258,7 +256,7 @@ class ReptileOptimizer(WrappedOptimizer):
 
     @torch.no_grad()
     def meta_step(self) -> None:
-        """Meta step now: move the slow weights toward the model's, then reset the model to them.
+        """Meta step now: move the meta weights toward the model's, then reset the model to them.
 
         With no inner step since the last meta step there is nothing to meta-learn from: it
         does nothing and is not counted.
@@ -268,18 +266,18 @@ class ReptileOptimizer(WrappedOptimizer):
         uniform = self._prepare_meta_step()
         for hook in list(self._meta_step_pre_hooks.values()):
             hook(self)
-        fast_groups, slow_groups, frozen_fast, frozen_slow = self._split_frozen()
-        explored = [p for group in fast_groups for p in group]
-        slow_flat = [s for group in slow_groups for s in group]
+        explored_groups, meta_groups, frozen_explored, frozen_meta = self._split_frozen()
+        explored = [p for group in explored_groups for p in group]
+        meta_flat = [m for group in meta_groups for m in group]
         foreach = self._foreach_for(uniform)
-        targets, target_groups, losses_bad = explored, fast_groups, None
+        targets, target_groups, losses_bad = explored, explored_groups, None
         if self.process_group is not None and explored:
             targets, losses_bad = self._average_over_group(explored)
-            target_groups = _regroup(targets, fast_groups)
-        if self.master_weights and explored and not (uniform and explored[0].dtype == slow_flat[0].dtype):
-            # θᴸ in the slow weights' fp32, so the pseudo-gradient and the lerp are fp32 too
-            targets = [t if t.dtype == m.dtype else t.to(m.dtype) for t, m in zip(targets, slow_flat)]
-            target_groups = _regroup(targets, fast_groups)
+            target_groups = regroup(targets, explored_groups)
+        if self.master_weights and explored and not (uniform and explored[0].dtype == meta_flat[0].dtype):
+            # θᴸ in the meta weights' fp32, so the pseudo-gradient and the lerp are fp32 too
+            targets = [t if t.dtype == m.dtype else t.to(m.dtype) for t, m in zip(targets, meta_flat)]
+            target_groups = regroup(targets, explored_groups)
         if self.check_finite:
             # The targets are the explored weights, overwritten below, or fresh buffers: the
             # in-place AMP check may run on them.
@@ -289,31 +287,29 @@ class ReptileOptimizer(WrappedOptimizer):
             else:
                 losses_bad = bool(losses_bad)
             if losses_bad:
-                self._non_finite(explored, slow_flat, foreach, "a non-finite loss")
+                self._non_finite(explored, meta_flat, foreach, "a non-finite loss")
                 return
             if found is not None and bool(found):
-                self._non_finite(explored, slow_flat, foreach, "non-finite weights")
+                self._non_finite(explored, meta_flat, foreach, "non-finite weights")
                 return
 
-        apply_meta_step(self.meta_optimizer, slow_groups, target_groups, foreach)
-        _copy(explored, slow_flat, foreach)
-        _copy(frozen_slow, frozen_fast, foreach)
+        apply_meta_step(self.meta_optimizer, meta_groups, target_groups)
+        copy_(explored, meta_flat, foreach)
+        copy_(frozen_meta, frozen_explored, foreach)
         self._count_meta_step()
         for hook in list(self._meta_step_post_hooks.values()):
             hook(self)
 
     # --- internals ------------------------------------------------------------------------
     #
-    # Bookkeeping runs eagerly (torch.compiler.disable) under torch.compile: Dynamo drops
-    # attribute writes on Optimizer subclasses (pytorch/pytorch#171590), which would leave the
-    # counters, the slow weights' devices and the new param groups behind. The tensor work of
-    # the meta step — the finiteness check, the lerp, the copies — is traced.
+    # Bookkeeping runs eagerly under torch.compile (see _compile.py). The tensor work of the
+    # meta step (the finiteness check, the lerp, the copies) is traced.
 
-    @torch.compiler.disable
+    @eager
     def _adopt_new_groups_eagerly(self) -> None:
         self._adopt_new_groups()
 
-    @torch.compiler.disable
+    @eager
     def _count_inner_step(self, loss_finite: Tensor | None) -> bool:
         """Count the inner step (and AND its loss's finiteness in); is the meta step due?"""
         self.inner_step_count += 1
@@ -322,12 +318,12 @@ class ReptileOptimizer(WrappedOptimizer):
             self._losses_finite = loss_finite if self._losses_finite is None else self._losses_finite & loss_finite
         return self._steps_in_iteration >= self.inner_steps
 
-    @torch.compiler.disable
+    @eager
     def _prepare_meta_step(self) -> bool:
         self._adopt_new_groups()
         return self._follow_params()
 
-    @torch.compiler.disable
+    @eager
     def _count_meta_step(self) -> None:
         self.meta_step_count += 1
         self._consecutive_skips = 0
@@ -357,98 +353,97 @@ class ReptileOptimizer(WrappedOptimizer):
         """
         if self.foreach is not None:
             return self.foreach
-        return uniform and self._slow_layout is not None and self._slow_layout[1]
+        return uniform and self._meta_layout is not None and self._meta_layout[1]
 
     def _adopt_new_groups(self) -> None:
-        """Give groups added through ``opt.inner.add_param_group`` slow weights and a meta group."""
+        """Give groups added through ``opt.inner.add_param_group`` meta weights and a meta group."""
         groups = self.inner.param_groups
         if self.param_groups is not groups:  # the inner optimizer was reloaded on its own
             self.param_groups, self.state = groups, self.inner.state
-        if len(groups) < len(self._slow_groups):
+        if len(groups) < len(self._meta_groups):
             raise RuntimeError(
                 f"ReptileOptimizer: the inner optimizer has {len(groups)} param groups, but "
-                f"{len(self._slow_groups)} have slow weights; param groups cannot be removed"
+                f"{len(self._meta_groups)} have meta weights; param groups cannot be removed"
             )
-        for group in groups[len(self._slow_groups):]:
-            slow = _slow_copy(group["params"], self.master_weights)
-            self._slow_groups.append(slow)
-            self._slow_layout = None
-            self.meta_optimizer.add_param_group({"params": slow})
-        for i, (group, slow) in enumerate(zip(groups, self._slow_groups)):
-            if len(group["params"]) != len(slow):
+        for group in groups[len(self._meta_groups):]:
+            weights = meta_copy(group["params"], self.master_weights)
+            self._meta_groups.append(weights)
+            self._meta_layout = None
+            self.meta_optimizer.add_param_group({"params": weights})
+        for i, (group, weights) in enumerate(zip(groups, self._meta_groups)):
+            if len(group["params"]) != len(weights):
                 raise RuntimeError(
                     f"ReptileOptimizer: param group {i} now has {len(group['params'])} parameters "
-                    f"but {len(slow)} slow weights; add parameters with add_param_group instead"
+                    f"but {len(weights)} meta weights; add parameters with add_param_group instead"
                 )
 
     def _follow_params(self) -> bool:
-        """Move slow weights (and their meta optimizer state) to their parameter's device/dtype.
+        """Move meta weights (and their meta optimizer state) to their parameter's device/dtype.
 
         ``model.to(...)`` / ``model.double()`` change the parameters in place after this
-        optimizer was built; like torch.optim state, the slow copies follow lazily. Returns
-        whether the parameters share one device and dtype, and the slow weights too (fp32 for
-        half-precision parameters under ``master_weights``, else the parameters'). The common case
-        costs one C++ grouping call over the parameters (a third of comparing the pairs in
-        Python): the slow weights' common device and dtype is cached, as only this class
-        moves them.
+        optimizer was built; like torch.optim state, the meta copies follow lazily. Returns
+        whether the parameters share one device and dtype, and the meta weights too (fp32 for
+        half-precision parameters under ``master_weights``, else the parameters'). The common
+        case is one pass over the parameters: the meta weights' layout is cached, as only this
+        class moves them.
         """
         groups = self.param_groups
         params = groups[0]["params"] if len(groups) == 1 else [p for g in groups for p in g["params"]]
-        key = _common_device_and_dtype(params)
+        key = common_device_and_dtype(params)
         if key is not None:
-            key = (key[0], _slow_dtype(key[1], self.master_weights))
-            if self._slow_layout is None:
-                self._slow_layout = _layout(list(self.meta_parameters()))
-            if key == self._slow_layout[0]:
+            key = (key[0], meta_dtype(key[1], self.master_weights))
+            if self._meta_layout is None:
+                self._meta_layout = layout(list(self.meta_parameters()))
+            if key == self._meta_layout[0]:
                 return True
-        for i, (group, slow) in enumerate(zip(self.param_groups, self._slow_groups)):
-            for p, s in zip(group["params"], slow):
-                dtype = _slow_dtype(p.dtype, self.master_weights)
-                if s.device != p.device or s.dtype != dtype:
-                    s.data = s.data.to(device=p.device, dtype=dtype)
-                    self._follow_meta_state(s, self.meta_optimizer.param_groups[i])
-        self._slow_layout = _layout(list(self.meta_parameters()))  # now the parameters' layout
+        for i, (group, weights) in enumerate(zip(self.param_groups, self._meta_groups)):
+            for p, m in zip(group["params"], weights):
+                dtype = meta_dtype(p.dtype, self.master_weights)
+                if m.device != p.device or m.dtype != dtype:
+                    m.data = m.data.to(device=p.device, dtype=dtype)
+                    self._follow_meta_state(m, self.meta_optimizer.param_groups[i])
+        self._meta_layout = layout(list(self.meta_parameters()))  # now the parameters' layout
         return key is not None
 
-    def _follow_meta_state(self, slow: Tensor, group: dict[str, Any]) -> None:
+    def _follow_meta_state(self, weight: Tensor, group: dict[str, Any]) -> None:
         # torch.optim's policy on load_state_dict: "step" stays where it is unless capturable
         # or fused; other floating state takes the parameter's dtype, all of it its device.
-        state = self.meta_optimizer.state.get(slow, {})
+        state = self.meta_optimizer.state.get(weight, {})
         for key, value in state.items():
             if not isinstance(value, Tensor):
                 continue
             if key == "step":
                 if group.get("capturable") or group.get("fused"):
-                    state[key] = value.to(device=slow.device)
+                    state[key] = value.to(device=weight.device)
             elif value.is_floating_point():
-                state[key] = value.to(device=slow.device, dtype=slow.dtype)
+                state[key] = value.to(device=weight.device, dtype=weight.dtype)
             else:
-                state[key] = value.to(device=slow.device)
+                state[key] = value.to(device=weight.device)
 
     def _split_frozen(self) -> tuple[list[list[Tensor]], list[list[Tensor]], list[Tensor], list[Tensor]]:
-        fast_groups, slow_groups, frozen_fast, frozen_slow = [], [], [], []
-        for group, slow in zip(self.param_groups, self._slow_groups):
+        explored_groups, meta_groups, frozen_explored, frozen_meta = [], [], [], []
+        for group, weights in zip(self.param_groups, self._meta_groups):
             params = group["params"]
             if all(p.requires_grad for p in params):  # the common case: no list building
-                fast_groups.append(params)
-                slow_groups.append(slow)
+                explored_groups.append(params)
+                meta_groups.append(weights)
                 continue
-            fast_groups.append([p for p in params if p.requires_grad])
-            slow_groups.append([s for p, s in zip(params, slow) if p.requires_grad])
-            frozen_fast += [p for p in params if not p.requires_grad]
-            frozen_slow += [s for p, s in zip(params, slow) if not p.requires_grad]
-        return fast_groups, slow_groups, frozen_fast, frozen_slow
+            explored_groups.append([p for p in params if p.requires_grad])
+            meta_groups.append([m for p, m in zip(params, weights) if p.requires_grad])
+            frozen_explored += [p for p in params if not p.requires_grad]
+            frozen_meta += [m for p, m in zip(params, weights) if not p.requires_grad]
+        return explored_groups, meta_groups, frozen_explored, frozen_meta
 
     def _end_iteration(self) -> None:
         self._steps_in_iteration = 0
         self._losses_finite = None
 
-    @torch.compiler.disable
-    def _non_finite(self, explored: list[Tensor], slow: list[Tensor], foreach: bool, what: str) -> None:
-        """Put the model back on the slow weights, drop poisoned inner state, then skip or raise."""
-        _copy(explored, slow, foreach)
+    @eager
+    def _non_finite(self, explored: list[Tensor], meta: list[Tensor], foreach: bool, what: str) -> None:
+        """Put the model back on the meta weights, drop poisoned inner state, then skip or raise."""
+        copy_(explored, meta, foreach)
         self._end_iteration()
-        _drop_non_finite_state(self.inner)
+        drop_non_finite_state(self.inner)
         if self.on_nonfinite == "skip" and self._consecutive_skips < self.max_consecutive_skips:
             self.skipped_meta_steps += 1
             self._consecutive_skips += 1
@@ -463,6 +458,8 @@ class ReptileOptimizer(WrappedOptimizer):
             "holding non-finite values was dropped"
         )
 
+    # --- state_dict ----------------------------------------------------------------------
+
     def _state(self) -> dict[str, Any]:
         self._adopt_new_groups()
         self._follow_params()
@@ -470,7 +467,7 @@ class ReptileOptimizer(WrappedOptimizer):
         return {
             "inner": self.inner.state_dict(),
             "meta_optimizer": self.meta_optimizer.state_dict(),
-            "meta_params": [list(slow) for slow in self._slow_groups],
+            "meta_weights": [list(weights) for weights in self._meta_groups],
             "inner_steps": self.inner_steps,
             "inner_step_count": self.inner_step_count,
             "meta_step_count": self.meta_step_count,
@@ -483,27 +480,16 @@ class ReptileOptimizer(WrappedOptimizer):
         }
 
     def _load_state(self, state_dict: dict[str, Any]) -> None:
-        keys = ("inner", "meta_optimizer", "meta_params", "inner_step_count", "meta_step_count",
+        if "meta_weights" not in state_dict and "meta_params" in state_dict:  # the key until 0.1
+            state_dict = {**state_dict, "meta_weights": state_dict["meta_params"]}
+        keys = ("inner", "meta_optimizer", "meta_weights", "inner_step_count", "meta_step_count",
                 "steps_in_iteration")
         self._require_keys(state_dict, keys, "ReptileOptimizer")
         self._adopt_new_groups()
         self._follow_params()
         # Everything is checked before anything changes.
-        saved = state_dict["meta_params"]
-        if [len(g) for g in saved] != [len(g) for g in self._slow_groups]:
-            raise ValueError(
-                "Invalid ReptileOptimizer state_dict: meta_params group sizes "
-                f"{[len(g) for g in saved]} do not match this optimizer's "
-                f"{[len(g) for g in self._slow_groups]}"
-            )
-        for saved_group, slow in zip(saved, self._slow_groups):
-            for src, dst in zip(saved_group, slow):
-                if not isinstance(src, Tensor) or src.shape != dst.shape:
-                    shape = tuple(src.shape) if isinstance(src, Tensor) else type(src).__name__
-                    raise ValueError(
-                        "Invalid ReptileOptimizer state_dict: a meta parameter of shape "
-                        f"{shape} does not match {tuple(dst.shape)}"
-                    )
+        saved = state_dict["meta_weights"]
+        _check_saved_weights(saved, self._meta_groups)
         inner_steps = _saved_count(state_dict, "inner_steps", self.inner_steps, minimum=1)
         counts = {key: _saved_count(state_dict, key, 0) for key in
                   ("inner_step_count", "meta_step_count", "steps_in_iteration",
@@ -523,7 +509,8 @@ class ReptileOptimizer(WrappedOptimizer):
             raise ValueError(f"Invalid ReptileOptimizer state_dict: losses_finite {flag!r} is not a bool")
         for key, optimizer in (("inner_type", self.inner), ("meta_optimizer_type", self.meta_optimizer)):
             saved_type = state_dict.get(key)
-            if saved_type is not None and saved_type != type(optimizer).__qualname__:
+            if saved_type is not None and saved_type != type(optimizer).__qualname__ \
+                    and not (saved_type == "SGD" and isinstance(optimizer, LerpSGD)):  # the old default
                 raise ValueError(
                     f"Invalid ReptileOptimizer state_dict: it holds {saved_type} state for the "
                     f"{key.removesuffix('_type').replace('_', ' ')}, which here is "
@@ -537,8 +524,8 @@ class ReptileOptimizer(WrappedOptimizer):
         self.inner.load_state_dict(state_dict["inner"])
         self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
         with torch.no_grad():
-            for saved_group, slow in zip(saved, self._slow_groups):
-                for src, dst in zip(saved_group, slow):
+            for saved_group, weights in zip(saved, self._meta_groups):
+                for src, dst in zip(saved_group, weights):
                     dst.copy_(src)
         self.inner_steps = inner_steps  # saved hyperparameters win, as in torch.optim
         self.inner_step_count = counts["inner_step_count"]
@@ -557,86 +544,21 @@ class ReptileOptimizer(WrappedOptimizer):
         )
 
 
-def is_plain_sgd(optimizer: Optimizer) -> bool:
-    """True when ``optimizer.step()`` on the pseudo-gradient is exactly a lerp per group."""
-    if type(optimizer) is not SGD:
-        return False
-    return all(
-        g["momentum"] == 0 and g["weight_decay"] == 0 and not g["nesterov"] and not g["maximize"]
-        for g in optimizer.param_groups
-    )
-
-
-@torch.no_grad()
-def apply_meta_step(
-    meta_optimizer: Optimizer,
-    meta_groups: list[list[Tensor]],
-    target_groups: list[list[Tensor]],
-    foreach: bool | None = None,
-) -> None:
-    """Step ``meta_optimizer`` (over ``meta_groups``) with the pseudo-gradient meta − target.
-
-    For plain SGD this is a fused lerp that needs no gradient buffers; it runs the optimizer's
-    step pre/post hooks (its own and the global ones) as ``meta_optimizer.step()`` would. Any
-    other optimizer gets ``.grad = meta − target`` on each meta tensor and really steps, and
-    the gradients are freed afterwards. ``foreach=None`` is
-    :func:`reptile_opt.functional.default_foreach`'s choice.
-    """
-    if is_plain_sgd(meta_optimizer):
-        _lerp_step(meta_optimizer, meta_groups, target_groups, foreach)
-        return
-    for meta, target in zip(meta_groups, target_groups):
-        for m, t in zip(meta, target):
-            m.grad = m - t
-    meta_optimizer.step()
-    for meta in meta_groups:
-        for m in meta:
-            m.grad = None
-
-
-def _lerp_step(meta_optimizer: Optimizer, meta_groups: list[list[Tensor]],
-               target_groups: list[list[Tensor]], foreach: bool | None) -> None:
-    args: tuple[Any, ...] = (meta_optimizer,)
-    name = f"Optimizer.step#{type(meta_optimizer).__name__}.step"
-    with torch.autograd.profiler.record_function(name):
-        for pre_hook in chain(_global_optimizer_pre_hooks.values(),
-                              meta_optimizer._optimizer_step_pre_hooks.values()):
-            pre_hook(meta_optimizer, args, {})
-        if foreach is None:
-            foreach = default_foreach([m for meta in meta_groups for m in meta])
-        update = _multi_tensor_reptile_update if foreach else _single_tensor_reptile_update
-        for meta, target, group in zip(meta_groups, target_groups, meta_optimizer.param_groups):
-            if meta:  # the groups match by construction: skip reptile_update's argument checks
-                update(meta, target, float(group["lr"]))  # lr read after the pre hooks
-        # The lerp stands in for meta_optimizer.step(); tell its LR schedulers so.
-        meta_optimizer._opt_called = True  # type: ignore[attr-defined]
-        for post_hook in chain(meta_optimizer._optimizer_step_post_hooks.values(),
-                               _global_optimizer_post_hooks.values()):
-            post_hook(meta_optimizer, args, {})
-
-
-def _wrapped_chain(optimizer: Optimizer) -> Iterator[Optimizer]:
-    while True:
-        yield optimizer
-        if not isinstance(optimizer, WrappedOptimizer):
-            return
-        optimizer = optimizer.inner
-
-
-def _holds_non_finite(value: Any) -> bool:
-    if isinstance(value, Tensor):
-        return value.is_floating_point() and not bool(value.isfinite().all())
-    if isinstance(value, (list, tuple)):
-        return any(_holds_non_finite(v) for v in value)
-    if isinstance(value, dict):
-        return any(_holds_non_finite(v) for v in value.values())
-    return False
-
-
-def _drop_non_finite_state(optimizer: Optimizer) -> None:
-    """Forget the per-parameter state that holds NaN/inf (those parameters start afresh)."""
-    for param in [p for p, s in optimizer.state.items() if _holds_non_finite(s)]:
-        del optimizer.state[param]
+def _check_saved_weights(saved: Any, meta_groups: list[list[Tensor]]) -> None:
+    if not isinstance(saved, list) or [len(g) for g in saved] != [len(g) for g in meta_groups]:
+        sizes = [len(g) for g in saved] if isinstance(saved, list) else type(saved).__name__
+        raise ValueError(
+            f"Invalid ReptileOptimizer state_dict: meta_weights group sizes {sizes} do not match "
+            f"this optimizer's {[len(g) for g in meta_groups]}"
+        )
+    for saved_group, weights in zip(saved, meta_groups):
+        for src, dst in zip(saved_group, weights):
+            if not isinstance(src, Tensor) or src.shape != dst.shape:
+                shape = tuple(src.shape) if isinstance(src, Tensor) else type(src).__name__
+                raise ValueError(
+                    "Invalid ReptileOptimizer state_dict: a meta weight of shape "
+                    f"{shape} does not match {tuple(dst.shape)}"
+                )
 
 
 def _saved_count(state_dict: dict[str, Any], key: str, default: int, minimum: int = 0) -> int:
@@ -657,43 +579,3 @@ def _check_group_sizes(saved: Any, optimizer: Optimizer, what: str) -> None:
             f"Invalid ReptileOptimizer state_dict: {what} param group sizes {saved_sizes} do not "
             f"match this optimizer's {sizes}"
         )
-
-
-def _common_device_and_dtype(tensors: list[Tensor]) -> tuple[torch.device, torch.dtype] | None:
-    """The (device, dtype) all ``tensors`` share, or None when they are mixed (or absent)."""
-    keys = torch._C._group_tensors_by_device_and_dtype([list(tensors)], False) if tensors else {}
-    return next(iter(keys)) if len(keys) == 1 else None
-
-
-def _regroup(flat: list[Tensor], groups: list[list[Tensor]]) -> list[list[Tensor]]:
-    """``flat`` cut into lists of the sizes of ``groups``."""
-    out, start = [], 0
-    for group in groups:
-        out.append(flat[start:start + len(group)])
-        start += len(group)
-    return out
-
-
-def _layout(tensors: list[Tensor]) -> tuple[tuple[torch.device, torch.dtype] | None, bool]:
-    key = _common_device_and_dtype(tensors)
-    return key, key is not None and _has_foreach_support(tensors, key[0])
-
-
-def _slow_dtype(dtype: torch.dtype, master_weights: bool) -> torch.dtype:
-    """The slow weights' dtype for a parameter's: fp32 for fp16/bf16 under master weights."""
-    return torch.float32 if master_weights and dtype in _HALF_DTYPES else dtype
-
-
-def _slow_copy(params: Iterable[Tensor], master_weights: bool = False) -> list[Tensor]:
-    return [p.detach().to(_slow_dtype(p.dtype, master_weights), copy=True,
-                          memory_format=torch.preserve_format) for p in params]
-
-
-def _copy(dst: list[Tensor], src: list[Tensor], foreach: bool) -> None:
-    if not dst:
-        return
-    if foreach:
-        torch._foreach_copy_(dst, src)
-    else:
-        for d, s in zip(dst, src):
-            d.copy_(s)

@@ -16,7 +16,8 @@ import itertools
 from collections.abc import Callable, Iterable, Iterator
 from typing import Generic, TypeVar
 
-from ._checks import check_choice, check_count
+from ._checks import check_bool, check_choice, check_count
+from .reptile import ReptileOptimizer
 
 __all__ = ["FineGrainedTasks"]
 
@@ -29,14 +30,20 @@ class FineGrainedTasks(Generic[Batch]):
 
     Args:
         iterable: any re-iterable source of batches (a ``DataLoader``, with a
-            ``DistributedSampler`` too: ``set_epoch`` is passed through).
-        inner_steps: L.
+            ``DistributedSampler`` too: ``set_epoch`` is passed through). A one-shot iterator
+            (a generator) serves one pass; a later pass that gets no batch from it raises
+            ``RuntimeError`` instead of being an empty epoch.
+        inner_steps: L, an int, or the ``ReptileOptimizer`` the batches are for:
+            ``FineGrainedTasks(loader, opt)`` takes L from ``opt.inner_steps`` (also after
+            ``opt.load_state_dict`` changes it), so the meta steps cannot fall mid-batch.
         mode: ``"same"`` or ``"fresh"``.
         augment: ``batch -> batch``, called at every inner step.
         drop_last: in ``"fresh"`` mode, drop the batches at the end of an epoch that do not fill
             a whole meta-iteration (default), so every epoch ends on a meta step. With
             ``drop_last=False`` they are served, and the optimizer's step counter carries the
-            unfinished meta-iteration into the next epoch.
+            unfinished meta-iteration into the next epoch. A bool.
+        optimizer: the ``ReptileOptimizer`` to check an int ``inner_steps`` against: a
+            mismatch is a ``ValueError`` here and at the start of every pass.
 
     In ``"fresh"`` mode batches are pulled from the source lazily, one per inner step (a
     ``DataLoader`` keeps prefetching as usual). To drop an incomplete last meta-iteration
@@ -48,23 +55,67 @@ class FineGrainedTasks(Generic[Batch]):
     def __init__(
         self,
         iterable: Iterable[Batch],
-        inner_steps: int,
+        inner_steps: int | ReptileOptimizer,
         mode: str = "same",
         augment: Callable[[Batch], Batch] | None = None,
         *,
         drop_last: bool = True,
+        optimizer: ReptileOptimizer | None = None,
     ) -> None:
-        check_count("inner_steps", inner_steps)
+        if optimizer is not None and not isinstance(optimizer, ReptileOptimizer):
+            raise TypeError(f"Invalid optimizer: expected a ReptileOptimizer, got {type(optimizer).__name__}")
+        if isinstance(inner_steps, ReptileOptimizer):
+            if optimizer is not None and optimizer is not inner_steps:
+                raise ValueError("Invalid optimizer: inner_steps is another ReptileOptimizer")
+            optimizer, steps = inner_steps, None
+        else:
+            steps = check_count("inner_steps", inner_steps)
         check_choice("mode", mode, MODES)
         if augment is not None and not callable(augment):
             raise TypeError(f"Invalid augment: {augment!r} is not callable")
+        check_bool("drop_last", drop_last)
         self.iterable = iterable
-        self.inner_steps = inner_steps
+        self.optimizer = optimizer
+        self._inner_steps = steps
         self.mode = mode
         self.augment = augment
         self.drop_last = drop_last
+        self._passes = 0
+        self._checked_inner_steps()
+
+    @property
+    def inner_steps(self) -> int:
+        """L: the given int, else the optimizer's current ``inner_steps``."""
+        return self._checked_inner_steps()
+
+    def _checked_inner_steps(self) -> int:
+        if self.optimizer is None:
+            return self._inner_steps  # type: ignore[return-value]
+        if self._inner_steps is not None and self._inner_steps != self.optimizer.inner_steps:
+            raise ValueError(
+                f"Invalid inner_steps: {self._inner_steps}, but the ReptileOptimizer takes its meta "
+                f"step every {self.optimizer.inner_steps} inner steps; pass the optimizer alone "
+                "(FineGrainedTasks(loader, opt)) to take L from it"
+            )
+        return self.optimizer.inner_steps
 
     def __iter__(self) -> Iterator[Batch]:
+        self._checked_inner_steps()  # a mismatch is refused before the pass starts
+        one_shot = isinstance(self.iterable, Iterator)
+        again = self._passes > 0
+        self._passes += 1
+        served = 0
+        for batch in self._pass():
+            served += 1
+            yield batch
+        if one_shot and again and served == 0:
+            raise RuntimeError(
+                f"FineGrainedTasks: the source ({type(self.iterable).__name__}) is a one-shot iterator "
+                "that an earlier pass used up, so this pass has no batches; pass a re-iterable source "
+                "(a list, a DataLoader) or a new FineGrainedTasks over a new iterator for each epoch"
+            )
+
+    def _pass(self) -> Iterator[Batch]:
         if self.mode == "same":
             for batch in self.iterable:
                 for _ in range(self.inner_steps):
@@ -116,6 +167,6 @@ class FineGrainedTasks(Generic[Batch]):
                 return
 
     def __repr__(self) -> str:
-        return f"FineGrainedTasks(inner_steps={self.inner_steps}, mode={self.mode!r})"
+        return f"FineGrainedTasks(inner_steps={self._inner_steps or self.optimizer.inner_steps}, mode={self.mode!r})"
 
 

@@ -73,6 +73,8 @@ def test_scheduler_and_invalid_arguments():
         GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2.0)
     with pytest.raises(TypeError, match="Invalid inner optimizer"):
         GradientAccumulation(model, 2)
+    with pytest.raises(TypeError, match="GradientAccumulation cannot be nested"):
+        GradientAccumulation(GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2), 2)
     opt = GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2)
     sched = torch.optim.lr_scheduler.StepLR(opt, 1, gamma=0.1)
     opt.step()

@@ -207,7 +207,7 @@ def test_model_double_after_meta_steps_moves_the_meta_optimizer_state_too():
         state = opt.meta_optimizer.state[s]
         assert s.dtype == state["exp_avg"].dtype == state["exp_avg_sq"].dtype == torch.float64
     sd = opt.state_dict()
-    assert all(t.dtype == torch.float64 for t in sd["meta_params"][0])
+    assert all(t.dtype == torch.float64 for t in sd["meta_weights"][0])
 
 
 # --- groups added to the inner optimizer -----------------------------------------------------
@@ -261,7 +261,7 @@ def test_the_saved_inner_steps_win():
         (lambda sd: sd.update(inner_step_count=0), "exceeds inner_step_count 0"),
         (lambda sd: sd.update(skipped_meta_steps=1.5), "skipped_meta_steps 1.5"),
         (lambda sd: sd.update(inner_steps=0), "inner_steps 0"),
-        (lambda sd: sd["meta_params"][0][1].fill_(float("nan")), "meta weights are not all finite"),
+        (lambda sd: sd["meta_weights"][0][1].fill_(float("nan")), "meta weights are not all finite"),
         (lambda sd: sd.update(losses_finite="yes"), "losses_finite"),
     ],
 )
@@ -275,13 +275,13 @@ def test_inconsistent_checkpoints_are_refused_before_anything_changes(edit, mess
         opt.load_state_dict(sd)
     after = opt.state_dict()
     assert after["inner"] == before["inner"] and after["inner_step_count"] == 0
-    assert same(before["meta_params"][0], after["meta_params"][0])
+    assert same(before["meta_weights"][0], after["meta_weights"][0])
 
 
 def test_a_meta_optimizer_state_of_another_kind_is_refused():
     _, with_adam = trained(meta=functools.partial(torch.optim.Adam, lr=0.01))
     _, opt = trained(steps=0)
-    with pytest.raises(ValueError, match="Adam state for the meta optimizer, which here is SGD"):
+    with pytest.raises(ValueError, match="Adam state for the meta optimizer, which here is LerpSGD"):
         opt.load_state_dict(with_adam.state_dict())
     _, adam_inner = trained(inner=torch.optim.Adam)
     with pytest.raises(ValueError, match="Adam state for the inner, which here is SGD"):
@@ -357,7 +357,7 @@ def test_nesting_reptile_optimizers_is_refused():
         ReptileOptimizer(GradientAccumulation(inner, 2), 3)
 
 
-# --- hooks on the fused lerp path ------------------------------------------------------------
+# --- hooks on the lerp path ------------------------------------------------------------------
 
 
 def test_meta_optimizer_step_hooks_fire_on_the_lerp_path():
@@ -368,7 +368,10 @@ def test_meta_optimizer_step_hooks_fire_on_the_lerp_path():
     opt.meta_optimizer.register_step_post_hook(lambda o, a, k: calls.append(("post", o, a, k)))
     train(model, opt, 6)
     meta = opt.meta_optimizer
-    assert calls == [("pre", meta, (meta,), {}), ("post", meta, (meta,), {})] * 3
+    assert [(event, o, k) for event, o, _, k in calls] == [("pre", meta, {}), ("post", meta, {})] * 3
+    # torch's step wrapper hands the hooks the call's arguments: the optimizer and θᴸ per group
+    (_, _, args, _) = calls[0]
+    assert args[0] is meta and [len(targets) for targets in args[1]] == [len(list(model.parameters()))]
 
 
 def test_global_optimizer_hooks_see_the_meta_step():
@@ -447,13 +450,13 @@ def test_deepcopy_and_pickle_give_working_optimizers():
         assert clone.meta_step_count == opt.meta_step_count == 2
 
 
-# foreach=None was torch.optim's per-device rule (single-tensor on CPU); issue 10 measured foreach
-# faster for the in-place meta step on CPU too and made None clip_grad_norm_'s rule (CPU included).
+# foreach=None was torch.optim's per-device rule (single-tensor on CPU); foreach measured faster
+# for the in-place meta step on CPU too, so None is clip_grad_norm_'s rule (CPU included).
 @pytest.mark.parametrize("foreach, fused_calls", [(None, 1), (True, 1), (False, 0)])
 def test_foreach_none_chooses_per_device_like_torch_optim(monkeypatch, foreach, fused_calls):
     calls = []
-    real = reptile_opt.reptile._multi_tensor_reptile_update
-    monkeypatch.setattr(reptile_opt.reptile, "_multi_tensor_reptile_update",
+    real = reptile_opt.meta._multi_tensor_reptile_update
+    monkeypatch.setattr(reptile_opt.meta, "_multi_tensor_reptile_update",
                         lambda *a: calls.append(1) or real(*a))
     model = small_model()
     opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 1, 0.5, foreach=foreach)

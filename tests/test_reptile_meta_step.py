@@ -1,4 +1,4 @@
-"""The meta step's finiteness check (issue 10): GradScaler's inf check at scale 1.
+"""The meta step's finiteness check: GradScaler's inf check at scale 1.
 
 ``found_non_finite_`` runs ``torch._amp_foreach_non_finite_check_and_unscale_`` once over tensors
 that share a device and dtype, and per (device, dtype) group otherwise, with ``isfinite`` for
@@ -10,8 +10,8 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-import reptile_opt.reptile
 from reptile_opt import NonFiniteError, ReptileOptimizer
+from reptile_opt._tensors import common_device_and_dtype
 from reptile_opt.functional import all_finite, found_non_finite_
 from reptile_opt.testing import strategies as rst
 
@@ -159,5 +159,4 @@ def test_a_model_moved_to_another_dtype_is_still_checked(monkeypatch):
     with pytest.raises(NonFiniteError):
         opt.step()
     assert all(s.dtype == torch.float64 for s in opt.meta_parameters())
-    assert reptile_opt.reptile._common_device_and_dtype(list(opt.meta_parameters())) == \
-        (torch.device("cpu"), torch.float64)
+    assert common_device_and_dtype(list(opt.meta_parameters())) == (torch.device("cpu"), torch.float64)

@@ -8,7 +8,7 @@ import textwrap
 import pytest
 import torch
 
-from reptile_opt import NonFiniteError, ReptileOptimizer
+from reptile_opt import LerpSGD, NonFiniteError, ReptileOptimizer
 
 from .helpers import clone_params, inner_step, run_plain, targets_for
 
@@ -56,6 +56,17 @@ def test_invalid_arguments_raise_before_any_state_changes(kwargs, error, message
         ReptileOptimizer(inner, **kwargs)
     assert all(torch.equal(b, p) for b, p in zip(before, model.parameters()))
     assert not inner.state and len(inner.param_groups) == 1
+
+
+def test_the_default_meta_lr_is_the_papers_beta_not_plain_training():
+    model, reference = small_model(), small_model()
+    opt = ReptileOptimizer(sgd_over(model), 2)
+    assert isinstance(opt.meta_optimizer, LerpSGD) and opt.meta_optimizer.param_groups[0]["lr"] == 0.5
+    plain = sgd_over(reference)
+    train(model, opt, 4)
+    train(reference, plain, 4)
+    # β = 1 would land on the inner optimizer's own weights; the default does not.
+    assert not any(torch.equal(a, b) for a, b in zip(model.parameters(), reference.parameters(), strict=True))
 
 
 def test_inner_that_is_not_an_optimizer_is_refused():
@@ -274,7 +285,7 @@ def test_load_state_dict_refuses_a_mismatched_checkpoint():
     model = small_model()
     opt = ReptileOptimizer(sgd_over(model), 2)
     other = ReptileOptimizer(torch.optim.SGD(model[0].parameters(), lr=0.1), 2)
-    with pytest.raises(ValueError, match="meta_params group sizes"):
+    with pytest.raises(ValueError, match="meta_weights group sizes"):
         opt.load_state_dict(other.state_dict())
     with pytest.raises(ValueError, match="missing keys"):
         opt.load_state_dict({"inner": {}})
@@ -315,7 +326,7 @@ def test_resume_in_a_fresh_process_mid_iteration_is_bit_exact(tmp_path):
     resumed = torch.load(tmp_path / "resumed.pt", weights_only=True)
     for key, value in straight["model"].items():
         assert torch.equal(value, resumed["model"][key]), key
-    for a, b in zip(straight["opt"]["meta_params"][0], resumed["opt"]["meta_params"][0]):
+    for a, b in zip(straight["opt"]["meta_weights"][0], resumed["opt"]["meta_weights"][0]):
         assert torch.equal(a, b)
 
 

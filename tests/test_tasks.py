@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from torch.utils.data import DataLoader, DistributedSampler, TensorDataset
 
-from reptile_opt import FineGrainedTasks
+from reptile_opt import FineGrainedTasks, ReptileOptimizer
 
 
 @given(n=st.integers(0, 7), steps=st.integers(1, 4))
@@ -65,6 +65,11 @@ def test_sources_without_len_still_iterate():
         (dict(inner_steps=1.5), TypeError, "Invalid inner_steps: 1.5"),
         (dict(inner_steps=2, mode="new"), ValueError, "Invalid mode: 'new'"),
         (dict(inner_steps=2, augment=5), TypeError, "Invalid augment"),
+        (dict(inner_steps=2, drop_last="no"), TypeError, "Invalid drop_last: 'no'"),
+        (dict(inner_steps=2, drop_last=0), TypeError, "Invalid drop_last: 0"),
+        (dict(inner_steps=torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1)), TypeError,
+         "Invalid inner_steps"),
+        (dict(inner_steps=2, optimizer=3), TypeError, "Invalid optimizer: expected a ReptileOptimizer"),
     ],
 )
 def test_invalid_arguments(kwargs, error, message):
@@ -111,3 +116,53 @@ def test_fresh_mode_reads_a_source_without_len_one_meta_iteration_ahead_to_drop_
     log = []
     served(FineGrainedTasks(Recording(4, log, sized=False), 3, mode="fresh", drop_last=False), log)
     assert log == [e for i in range(4) for e in (("pull", i), ("serve", i))]
+
+
+def reptile(inner_steps):
+    return ReptileOptimizer(torch.optim.SGD([torch.nn.Parameter(torch.zeros(2))], lr=0.1), inner_steps)
+
+
+def test_the_optimizer_gives_inner_steps_and_keeps_giving_it_after_a_load():
+    opt = reptile(3)
+    tasks = FineGrainedTasks([10, 20], opt)
+    assert tasks.inner_steps == 3 and list(tasks) == [10, 10, 10, 20, 20, 20]
+    opt.load_state_dict(reptile(2).state_dict())  # a checkpoint's inner_steps win, as in torch.optim
+    assert list(tasks) == [10, 10, 20, 20]
+    fresh = FineGrainedTasks([1, 2, 3, 4, 5], reptile(2), "fresh")  # positional mode still works
+    assert list(fresh) == [1, 2, 3, 4]
+
+
+def test_an_explicit_inner_steps_that_disagrees_with_the_optimizer_is_refused():
+    opt = reptile(4)
+    with pytest.raises(ValueError, match="Invalid inner_steps: 3, but the ReptileOptimizer takes its meta step "
+                                         "every 4 inner steps"):
+        FineGrainedTasks([1], 3, optimizer=opt)
+    tasks = FineGrainedTasks([1], 4, optimizer=opt)
+    assert list(tasks) == [1] * 4
+    opt.load_state_dict(reptile(2).state_dict())
+    with pytest.raises(ValueError, match="Invalid inner_steps: 4"):
+        list(tasks)  # checked again at the start of each pass
+    with pytest.raises(ValueError, match="another ReptileOptimizer"):
+        FineGrainedTasks([1], reptile(2), optimizer=opt)
+
+
+def test_the_contract_forms_still_work():
+    assert list(FineGrainedTasks([7], 2)) == [7, 7]
+    assert list(FineGrainedTasks([7], inner_steps=2, mode="same", augment=None)) == [7, 7]
+
+
+@pytest.mark.parametrize("mode", ["same", "fresh"])
+def test_a_used_up_generator_is_an_error_not_an_empty_epoch(mode):
+    tasks = FineGrainedTasks((i for i in range(4)), 2, mode)
+    assert len(list(tasks)) == 4 + 4 * (mode == "same")
+    with pytest.raises(RuntimeError, match="one-shot iterator that an earlier pass used up"):
+        list(tasks)
+
+
+def test_a_generator_left_mid_pass_resumes_where_it_stopped():
+    tasks = FineGrainedTasks((i for i in range(4)), 2, "fresh")
+    for batch in tasks:
+        if batch == 1:
+            break
+    assert list(tasks) == [2, 3]  # not empty: no error
+    assert list(FineGrainedTasks(iter([]), 2)) == []  # an empty first pass is just empty

@@ -2,7 +2,7 @@
 
 Each of the K tasks runs its own L inner steps from θ_meta (``torch.func.functional_call`` on
 the model's parameters); the meta optimizer then takes a step with the pseudo-gradient
-θ_meta − mean_k θᴸ_k, which for the default ``SGD(lr=β)`` is
+θ_meta − mean_k θᴸ_k, which for the default ``LerpSGD(lr=β)`` is
 
     θ_meta ← θ_meta + β (mean_k θᴸ_k − θ_meta).
 
@@ -19,12 +19,18 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad_and_value, vmap
-from torch.optim import SGD, Optimizer
+from torch.optim import Optimizer
 
-from .._checks import check_choice, check_count, check_rate
+from .._checks import (
+    check_built_meta_optimizer,
+    check_choice,
+    check_count,
+    check_meta_optimizer_factory,
+    check_rate,
+)
 from ..errors import NonFiniteError
 from ..functional import all_finite
-from ..reptile import apply_meta_step
+from ..meta import LerpSGD, apply_meta_step
 from .optimizers import FunctionalOptimizer, sgd
 
 __all__ = ["BatchedReptile", "check_no_training_batchnorm"]
@@ -116,7 +122,11 @@ class BatchedReptile:
         inner_steps: L, inner steps per task.
         inner_optimizer: a functional optimizer (``reptile_opt.func.sgd`` / ``adam``), started
             afresh for every task.
-        meta_lr: β for the default ``SGD(lr=meta_lr)`` meta optimizer.
+        meta_lr: β for the default ``LerpSGD(lr=meta_lr)`` meta optimizer. The default 1.0 is the
+            original Reptile's outer step size for its batched version (Nichol et al. 2018,
+            annealed there): the meta weights move to the mean of the K tasks' θᴸ, which is not
+            the inner optimizer's own trajectory (``ReptileOptimizer``, with its one trajectory,
+            defaults to 0.5 for that reason).
         meta_optimizer: a factory ``params -> Optimizer`` over the model's parameters, as in
             ``ReptileOptimizer``.
         engine: ``"vmap"`` (vectorised over tasks) or ``"serial"`` (a Python loop; the
@@ -156,13 +166,7 @@ class BatchedReptile:
         chunk_size = check_chunk_size(chunk_size)
         check_choice("randomness", randomness, RANDOMNESS)
         compile_options = check_compile(compile)
-        if isinstance(meta_optimizer, Optimizer):
-            raise TypeError(
-                f"Invalid meta_optimizer: got an optimizer instance ({type(meta_optimizer).__name__}); "
-                "pass a factory params -> Optimizer, e.g. functools.partial(torch.optim.Adam, lr=1e-3)"
-            )
-        if meta_optimizer is not None and not callable(meta_optimizer):
-            raise TypeError(f"Invalid meta_optimizer: {meta_optimizer!r} is not callable")
+        check_meta_optimizer_factory(meta_optimizer)
 
         self.model = model
         self.loss_fn = loss_fn
@@ -175,12 +179,8 @@ class BatchedReptile:
         self._names = [n for n, _ in trained]
         self._params = [p for _, p in trained]  # θ_meta, in the meta optimizer's order
         groups = [{"params": self._params}]
-        self.meta_optimizer = SGD(groups, lr=meta_lr) if meta_optimizer is None else meta_optimizer(groups)
-        if not isinstance(self.meta_optimizer, Optimizer):
-            raise TypeError(
-                f"Invalid meta_optimizer: the factory returned {type(self.meta_optimizer).__name__}, "
-                "not a torch.optim.Optimizer"
-            )
+        self.meta_optimizer = (LerpSGD(groups, lr=meta_lr) if meta_optimizer is None
+                               else check_built_meta_optimizer(meta_optimizer(groups), groups))
         self.meta_step_count = 0
         self.compile = compile
         trajectories = self._trajectory

@@ -1,0 +1,80 @@
+"""Tensor-list helpers of ReptileOptimizer: layouts, meta-weight copies, poisoned state."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+from torch.utils._foreach_utils import _has_foreach_support
+
+__all__ = ["Layout", "common_device_and_dtype", "copy_", "drop_non_finite_state", "layout",
+           "meta_copy", "meta_dtype", "regroup"]
+
+_HALF_DTYPES = (torch.float16, torch.bfloat16)
+
+# The (device, dtype) tensors share (None when mixed), and whether foreach kernels take them.
+Layout = tuple[tuple[torch.device, torch.dtype] | None, bool]
+
+
+def common_device_and_dtype(tensors: list[Tensor]) -> tuple[torch.device, torch.dtype] | None:
+    """The (device, dtype) all ``tensors`` share, or None when they are mixed (or absent)."""
+    if not tensors:
+        return None
+    dtype = tensors[0].dtype
+    if not all(t.dtype == dtype for t in tensors):  # dtypes first: cheaper than devices
+        return None
+    device = tensors[0].device
+    return (device, dtype) if all(t.device == device for t in tensors) else None
+
+
+def layout(tensors: list[Tensor]) -> Layout:
+    key = common_device_and_dtype(tensors)
+    return key, key is not None and _has_foreach_support(tensors, key[0])
+
+
+def regroup(flat: list[Tensor], groups: list[list[Tensor]]) -> list[list[Tensor]]:
+    """``flat`` cut into lists of the sizes of ``groups``."""
+    out, start = [], 0
+    for group in groups:
+        out.append(flat[start:start + len(group)])
+        start += len(group)
+    return out
+
+
+def meta_dtype(dtype: torch.dtype, master_weights: bool) -> torch.dtype:
+    """The meta weights' dtype for a parameter's: fp32 for fp16/bf16 under master weights."""
+    return torch.float32 if master_weights and dtype in _HALF_DTYPES else dtype
+
+
+def meta_copy(params: Iterable[Tensor], master_weights: bool = False) -> list[Tensor]:
+    return [p.detach().to(meta_dtype(p.dtype, master_weights), copy=True,
+                          memory_format=torch.preserve_format) for p in params]
+
+
+def copy_(dst: list[Tensor], src: list[Tensor], foreach: bool) -> None:
+    if not dst:
+        return
+    if foreach:
+        torch._foreach_copy_(dst, src)
+    else:
+        for d, s in zip(dst, src):
+            d.copy_(s)
+
+
+def _holds_non_finite(value: Any) -> bool:
+    if isinstance(value, Tensor):
+        return value.is_floating_point() and not bool(value.isfinite().all())
+    if isinstance(value, (list, tuple)):
+        return any(_holds_non_finite(v) for v in value)
+    if isinstance(value, dict):
+        return any(_holds_non_finite(v) for v in value.values())
+    return False
+
+
+def drop_non_finite_state(optimizer: Optimizer) -> None:
+    """Forget the per-parameter state that holds NaN/inf (those parameters start afresh)."""
+    for param in [p for p, s in optimizer.state.items() if _holds_non_finite(s)]:
+        del optimizer.state[param]

@@ -1,0 +1,144 @@
+"""The meta step as a torch.optim optimizer: ``LerpSGD``, and ``apply_meta_step`` for any other.
+
+Reptile's meta step is SGD with learning rate β on the pseudo-gradient θ_meta − θᴸ:
+
+.. math::
+    \\theta_{meta} \\leftarrow \\theta_{meta} - \\beta\\,(\\theta_{meta} - \\theta^L)
+    = \\mathrm{lerp}(\\theta_{meta}, \\theta^L, \\beta).
+
+``LerpSGD`` computes it as that lerp, one ``torch._foreach_lerp_`` per param group, so it needs
+no pseudo-gradient buffers, and β = 0 and β = 1 are exact (the identity and θᴸ). It is a real
+``torch.optim.Optimizer``: ``step`` runs through torch's own step wrapper, so step hooks (the
+optimizer's and the global ones), the profiler's ``Optimizer.step#LerpSGD.step`` range and LR
+schedulers' bookkeeping all see it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.optim import SGD, Optimizer
+
+from ._checks import check_bool, check_rate
+from .functional import _multi_tensor_reptile_update, _single_tensor_reptile_update, default_foreach
+
+__all__ = ["LerpSGD", "apply_meta_step", "is_plain_sgd"]
+
+# The options of a torch.optim.SGD param group that LerpSGD drops when it loads a plain SGD's
+# state_dict (ReptileOptimizer's default meta optimizer before LerpSGD), with their plain values.
+_PLAIN_SGD = {"momentum": 0, "dampening": 0, "weight_decay": 0, "nesterov": False, "maximize": False}
+_SGD_ONLY = ("fused", "differentiable")
+
+
+class LerpSGD(Optimizer):
+    """SGD on the pseudo-gradient θ_meta − θᴸ, computed as a lerp toward θᴸ.
+
+    ``step(targets)`` moves each parameter toward its target (the explored weights θᴸ), one
+    ``lerp_`` per tensor: θ ← θ + lr·(target − θ). This is ``torch.optim.SGD(lr=lr)`` given the
+    gradient θ − target, up to rounding, with β = 1 landing exactly on θᴸ. It is
+    ``ReptileOptimizer``'s and ``BatchedReptile``'s default meta optimizer, built as
+    ``LerpSGD(meta_weights, lr=meta_lr)``; schedule β with any LR scheduler on it.
+
+    Args:
+        params: the meta weights θ_meta (tensors or param groups), updated in place.
+        lr: β ≥ 0 (finite): 0 keeps θ_meta, 1 copies θᴸ.
+        foreach: one ``torch._foreach_lerp_`` per group instead of a ``lerp_`` per tensor;
+            ``None`` (default) uses it wherever the group's tensors (one device, native tensor
+            types) take it, CPU included: see ``reptile_opt.functional.default_foreach``.
+
+    It loads the state_dict of a plain ``torch.optim.SGD`` too (no momentum, weight decay,
+    nesterov or maximize), so checkpoints written when the default meta optimizer was SGD resume.
+    """
+
+    def __init__(self, params: Iterable[Tensor] | Iterable[dict[str, Any]], lr: float = 0.5, *,
+                 foreach: bool | None = None) -> None:
+        lr = check_rate("lr", lr)
+        if foreach is not None:
+            check_bool("foreach", foreach)
+        super().__init__(params, {"lr": lr, "foreach": foreach})
+        self.register_load_state_dict_pre_hook(_from_plain_sgd)
+
+    @torch.no_grad()
+    def step(self, targets: Sequence[Sequence[Tensor | None]]) -> None:  # type: ignore[override]
+        """Move every param group toward its targets: ``targets[i]`` matches group ``i``'s params.
+
+        A ``None`` target leaves its parameter as it is (as a ``None`` gradient does in
+        torch.optim). The lr is read from the group when the step runs, so a step pre hook may
+        still change it.
+        """
+        if len(targets) != len(self.param_groups):
+            raise ValueError(f"LerpSGD.step: {len(targets)} target lists for {len(self.param_groups)} param groups")
+        for group, target in zip(self.param_groups, targets):
+            params = group["params"]
+            if len(target) != len(params):
+                raise ValueError(f"LerpSGD.step: {len(target)} targets for {len(params)} parameters")
+            if any(t is None for t in target):
+                params = [p for p, t in zip(params, target) if t is not None]
+                target = [t for t in target if t is not None]
+            if not params:
+                continue
+            foreach = group["foreach"]
+            if foreach is None:
+                foreach = default_foreach(params)
+            update = _multi_tensor_reptile_update if foreach else _single_tensor_reptile_update
+            update(params, list(target), float(group["lr"]))
+
+
+def _from_plain_sgd(optimizer: Optimizer, state_dict: dict[str, Any]) -> dict[str, Any]:
+    """A plain SGD's state_dict, as LerpSGD's: its groups keep their lr (and scheduler keys)."""
+    groups = []
+    for group in state_dict["param_groups"]:
+        if any(key in group and group[key] != plain for key, plain in _PLAIN_SGD.items()):
+            options = {k: group[k] for k in _PLAIN_SGD if k in group}
+            raise ValueError(f"Invalid LerpSGD state_dict: it holds an SGD with {options}, which is not a lerp")
+        groups.append({k: v for k, v in group.items() if k not in _PLAIN_SGD and k not in _SGD_ONLY})
+    for group in groups:
+        group.setdefault("foreach", None)
+    return {**state_dict, "param_groups": groups}
+
+
+def is_plain_sgd(optimizer: Optimizer) -> bool:
+    """True for a ``torch.optim.SGD`` whose step is the lerp up to rounding (no momentum and the like).
+
+    Such an optimizer still steps on the pseudo-gradient (it needs ``.grad`` buffers); build
+    ``LerpSGD`` instead for the buffer-free lerp.
+    """
+    if type(optimizer) is not SGD:
+        return False
+    return all(all(g[key] == plain for key, plain in _PLAIN_SGD.items()) for g in optimizer.param_groups)
+
+
+@torch.no_grad()
+def apply_meta_step(
+    meta_optimizer: Optimizer,
+    meta_groups: list[list[Tensor]],
+    target_groups: list[list[Tensor]],
+) -> None:
+    """Step ``meta_optimizer`` (over ``meta_groups``) with the pseudo-gradient meta − target.
+
+    A ``LerpSGD`` steps toward the targets directly. Any other optimizer gets
+    ``.grad = meta − target`` on each meta tensor and really steps, and the gradients are freed
+    afterwards. Either way the step is ``meta_optimizer.step``, with its hooks.
+    """
+    if isinstance(meta_optimizer, LerpSGD):
+        meta_optimizer.step([_aligned(group["params"], meta, target) for group, meta, target
+                             in zip(meta_optimizer.param_groups, meta_groups, target_groups)])
+        return
+    for meta, target in zip(meta_groups, target_groups):
+        for m, t in zip(meta, target):
+            m.grad = m - t
+    meta_optimizer.step()
+    for meta in meta_groups:
+        for m in meta:
+            m.grad = None
+
+
+def _aligned(params: list[Tensor], meta: list[Tensor], target: list[Tensor]) -> list[Tensor | None]:
+    """``target`` in the order of the group's ``params``, None where ``meta`` leaves one out."""
+    if len(meta) == len(params):  # the common case: every parameter steps
+        return target
+    by_id = {id(m): t for m, t in zip(meta, target)}
+    return [by_id.get(id(p)) for p in params]
