@@ -1,16 +1,16 @@
 """The recipes trainer's meta stage against its supervised stage, and ReptileOptimizer's overhead on
-the depth net (issue 8).
+the depth net.
 
 1. **Stage throughput.** Image-steps per second (one image through one forward + backward +
    optimizer step) of the ``meta`` stage of ``meta_only`` against the ``supervised`` stage of
    ``supervised``: the same ResNet-18 DepthNet, batch 8, 64 × 64 (the demo's workload), each stage
-   built by the trainer itself (``Trainer._make_optimizer``, ``Trainer._augment``) and driven
-   through ``Trainer._updates``, the loop that ``Trainer.fit`` runs. A timing unit is
+   built by the trainer itself (``Trainer.runner``: the stage's runner and its optimizer) and
+   driven through the runner's ``updates``, the loop that ``Trainer.fit`` runs. A timing unit is
    ``--steps`` optimizer steps (4: one meta-iteration, or four supervised updates). Two data
-   sources: the trainer's own ``DataLoader`` (``Trainer._loader`` over the synthetic preset,
+   sources: the trainer's own ``DataLoader`` (``Trainer.loader`` over the synthetic preset,
    rendering included; the ``same`` meta mode renders one batch per L steps, the supervised
    stage one per step), and batches collated once and held in memory (training alone). The
-   timings leave out what ``Trainer._run_stage`` does around ``_updates``: one log row per
+   timings leave out what ``Trainer._run_stage`` does around ``updates``: one log row per
    update, the progress bar, and a checkpoint every ``checkpoint_every`` optimizer steps, which
    both stages pay per optimizer step alike. The meta stage's inner optimizer is plain SGD and
    the supervised stage's AdamW (the recipes' own); a breakdown variant runs the supervised stage
@@ -40,7 +40,7 @@ import torch
 from depth_recipes.losses import DepthLoss
 from depth_recipes.models import DepthNet
 from depth_recipes.recipes import create_recipe
-from depth_recipes.train import Trainer, _collate, build_model, create_train_dataset, seed_everything
+from depth_recipes.train import Trainer, build_model, collate, create_train_dataset, seed_everything
 from reptile_opt import ReptileOptimizer, functional
 
 BATCH = 8
@@ -81,8 +81,7 @@ class StageRunner:
         self.model = build_model(self.config).to(self.trainer.device)
         self.dataset = create_train_dataset(self.config)
         self.per_epoch = len(self.dataset) // self.stage.batch_size
-        self.optimizer, _ = self.trainer._make_optimizer(self.model, self.stage, self.per_epoch)
-        self.augment, _ = self.trainer._augment(self.stage)
+        self.runner = self.trainer.runner(self.index, self.model, self.per_epoch)
         self.model.train()
         self.data, self.epoch, self.cursor = data, 0, 0
         if data == "memory":  # the first batches of the epoch's order, collated once
@@ -91,15 +90,14 @@ class StageRunner:
     def _loader(self):
         if self.cursor + self.batches > self.per_epoch:
             self.epoch, self.cursor = self.epoch + 1, 0
-        loader = self.trainer._loader(self.dataset, self.index, self.stage, self.epoch, self.cursor,
-                                      self.cursor + self.batches)
+        loader = self.trainer.loader(self.dataset, self.index, self.epoch, self.cursor, self.cursor + self.batches)
         self.cursor += self.batches
         return loader
 
     def unit(self) -> float:
         source = self.held if self.data == "memory" else self._loader()
         done = 0
-        for _ in self.trainer._updates(self.stage, self.model, self.optimizer, source, self.augment):
+        for _ in self.runner.updates(self.model, source):
             done += 1
         assert done == self.updates, (done, self.updates)
         return done
@@ -203,7 +201,7 @@ def overhead(args: argparse.Namespace) -> None:
     from depth_recipes.data import create_dataset
 
     data = create_dataset("synthetic/replica", "train", size=(128, 128), seed=0)
-    batch = _collate([data[i] for i in range(BATCH)])
+    batch = collate([data[i] for i in range(BATCH)])
     plain, reptile = Overhead(False, args.inner_steps), Overhead(True, args.inner_steps)
     runners = {"plain AdamW": plain, "ReptileOptimizer": reptile}
     if args.breakdown:  # the wrapper's per-inner-step cost alone: its meta step never comes

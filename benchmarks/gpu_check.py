@@ -16,7 +16,7 @@ The workloads are the benchmark scripts' own, imported from them (not copied):
 * **MAML** (``bench_maml``): second-order MAML against higher and TorchOpt where installed
   (gradients checked equal first);
 * **recipes** (``bench_recipes.StageRunner``): the trainer's meta stage against its supervised
-  stage through ``Trainer._updates``, batches held in memory.
+  stage through the stage runners' ``updates``, batches held in memory.
 
 Variants of one benchmark run interleaved (A B C, then C B A), with ``torch.cuda.synchronize``
 before and after every timing on CUDA; we report medians. Ratios: for overhead rows the
@@ -188,11 +188,11 @@ def overhead_mlp(device: torch.device, size: Size) -> list[Row]:
 def overhead_depth(device: torch.device, size: Size) -> list[Row]:
     """bench_recipes.Overhead: ReptileOptimizer(AdamW) against plain AdamW on the ResNet-18 DepthNet."""
     from depth_recipes.data import create_dataset
-    from depth_recipes.train import _collate
+    from depth_recipes.training import collate
 
     cuda = device.type == "cuda"
     data = create_dataset("synthetic/replica", "train", size=(size.depth_size, size.depth_size), seed=0)
-    batch = {k: v.to(device) for k, v in _collate([data[i] for i in range(size.depth_batch)]).items()}
+    batch = {k: v.to(device) for k, v in collate([data[i] for i in range(size.depth_batch)]).items()}
     kinds = {"foreach": {"foreach": True}, "fused": {"fused": True}} if cuda else {"default": {}}
     fns, variants = {}, {}
     for kind, options in kinds.items():

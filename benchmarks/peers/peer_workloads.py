@@ -57,10 +57,10 @@ def micro(rounds: int = 30) -> Workload:
 
 def _depth_batches(n: int, size: int = 128, batch: int = 8) -> list[dict]:
     from depth_recipes.data import create_dataset
-    from depth_recipes.train import _collate
+    from depth_recipes.training import collate
 
     data = create_dataset("synthetic/replica", "train", size=(size, size), seed=0)
-    return [_collate([data[i] for i in range(j * batch, (j + 1) * batch)]) for j in range(n)]
+    return [collate([data[i] for i in range(j * batch, (j + 1) * batch)]) for j in range(n)]
 
 
 def depthnet(train: bool = True) -> nn.Module:
