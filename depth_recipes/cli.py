@@ -77,6 +77,11 @@ def _parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="the main job: meta_init against DSL and a compute-matched DSL")
     demo.add_argument("--out", default="runs/demo", help="the demo folder (default: runs/demo)")
 
+    from .nerf.command import add_arguments as nerf_arguments
+
+    nerf_arguments(commands.add_parser("nerf", help="a NeRF per depth source (none, gt, run folders) on a "
+                                       "synthetic room: results.json, report.html (docs/nerf.md)"))
+
     export = commands.add_parser("export-pointcloud", help="a test image's predicted depth as a coloured PLY")
     export.add_argument("run", help="a run folder, model.safetensors or checkpoint.pt")
     export.add_argument("--data", required=True, help="a dataset name")
@@ -144,6 +149,10 @@ def _dispatch(args: argparse.Namespace) -> int:
     elif args.command == "demo":
         print(run_demo(args.out))
         print(f"\nreport: {Path(args.out) / 'report.html'}; tables: {Path(args.out) / 'tables.md'}")
+    elif args.command == "nerf":
+        from .nerf.command import run_command
+
+        return run_command(args)
     elif args.command == "export-pointcloud":
         _export_pointcloud(args)
     return 0

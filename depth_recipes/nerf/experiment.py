@@ -1,0 +1,102 @@
+"""``depth-recipes nerf``: one scene, one NeRF per depth source, ``results.json`` and ``report.html``.
+
+A NeRF folder holds ``config.json`` (the protocol), ``variants/<key>/`` per depth source
+(``checkpoint.pt`` while training and after, ``result.json`` and ``renders.pt`` when finished),
+``results.json`` (the variants of the last command, keyed ``none``, ``gt`` or the run folder's
+name) and ``report.html``. Running the same command again resumes unfinished variants from their
+checkpoints and reuses finished ones; a folder made with another protocol is refused.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from ..files import atomic_write, atomic_write_text
+from ..recipes.config import ConfigError
+from .report import write_report
+from .supervision import DepthSource, depth_targets, parse_depth_sources, true_distance
+from .train import NerfSettings, evaluate_field, render_views, scene_rays, train_field
+from .views import load_views
+
+__all__ = ["run_nerf"]
+
+
+def _check_config(out: Path, settings: NerfSettings) -> None:
+    path = out / "config.json"
+    wanted = settings.to_dict()
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        differ = sorted(k for k in wanted.keys() | saved.keys() if saved.get(k) != wanted.get(k))
+        if differ:
+            key = differ[0]
+            raise ConfigError(f"{out} holds a NeRF run with {key}={saved.get(key)!r}, not {wanted.get(key)!r} "
+                             f"(see {path}): use another --out")
+    else:
+        atomic_write_text(path, json.dumps(wanted, indent=2) + "\n")
+
+
+def _describe(source: DepthSource) -> str:
+    return source.key if source.path is None else str(source.path.resolve())
+
+
+def run_nerf(out: str | Path, settings: NerfSettings, depth: list[str], *, device: str | torch.device = "auto",
+             progress: bool | None = None, log=print) -> dict[str, dict]:
+    """Train and test one NeRF per depth source on ``settings.scene``; the folder's results."""
+    from ..train import resolve_device
+
+    sources = parse_depth_sources(list(depth))
+    device = device if isinstance(device, torch.device) else resolve_device(device)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_config(out, settings)
+    scene = load_views(settings.scene, settings.train_views, settings.test_views, settings.size)
+    rays = scene_rays(scene.train, scene.low, scene.high)
+    near = rays.near.reshape(len(scene.train), -1)
+    far = rays.far.reshape(len(scene.train), -1)
+    results, renders, supervision = {}, {}, {}
+    for source in sources:
+        folder = out / "variants" / source.key
+        folder.mkdir(parents=True, exist_ok=True)
+        targets = depth_targets(source, scene.train, near, far, device)
+        if targets is not None:
+            supervision[source.key] = (targets[0][0], targets[1][0])
+        result_path, renders_path = folder / "result.json", folder / "renders.pt"
+        if result_path.is_file() and renders_path.is_file():
+            result = json.loads(result_path.read_text())
+            if result.get("source") != _describe(source):
+                raise ConfigError(f"{result_path} holds the variant of {result.get('source')}, "
+                                  f"not {_describe(source)}: use another --out")
+            log(f"{source.key}: finished earlier ({result_path})")
+            saved = torch.load(renders_path, weights_only=True)
+            results[source.key], renders[source.key] = result, (saved["color"], saved["distance"])
+            continue
+        flat = None if targets is None else (targets[0].reshape(-1), targets[1].reshape(-1))
+        field, stats = train_field(settings, scene, rays, flat, folder, device, progress=progress,
+                                   desc=f"nerf {source.key}")
+        colors, distances = render_views(field, settings, scene.test, scene.low, scene.high, device)
+        result = evaluate_field(colors, distances, scene.test)
+        result.update(steps=stats["steps"], train_seconds=stats["train_seconds"],
+                      steps_per_second=stats["steps"] / max(stats["train_seconds"], 1e-9),
+                      source=_describe(source), device=str(device))
+        if targets is not None:
+            distance, mask = targets
+            truth = torch.stack([true_distance(v).reshape(-1) for v in scene.train])
+            result["supervised_fraction"] = float(mask.float().mean())
+            result["source_mae"] = float((distance - truth).abs()[mask].mean()) if mask.any() else None
+        else:
+            result["supervised_fraction"], result["source_mae"] = 0.0, None
+        result["losses"] = stats["losses"]
+        rendered = {"color": colors, "distance": distances}
+        atomic_write(renders_path, lambda p, rendered=rendered: torch.save(rendered, p))
+        atomic_write_text(result_path, json.dumps(result, indent=2) + "\n")
+        log(f"{source.key}: psnr {result['psnr']:.2f} ssim {result['ssim']:.4f} depth_mae {result['depth_mae']:.3f} m "
+            f"({stats['steps']} steps, {stats['train_seconds']:.0f} s)")
+        results[source.key], renders[source.key] = result, (colors, distances)
+    summary = {k: {m: v for m, v in r.items() if m != "losses"} for k, r in results.items()}
+    atomic_write_text(out / "results.json", json.dumps(summary, indent=2) + "\n")
+    write_report(out / "report.html", scene.name, settings.to_dict(), summary, renders, scene.test,
+                 (scene.train[0], supervision))
+    return summary
