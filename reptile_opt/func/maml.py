@@ -86,35 +86,38 @@ class MAML:
             for named in (model.named_parameters, model.named_buffers)
         )
 
-    def _loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], x: Tensor, y: Tensor) -> Tensor:
-        prediction = functional_call(self.model, (params, buffers), (x,), tie_weights=self._tie_weights)
+    def _loss(self, params: dict[str, Tensor], x: Tensor, y: Tensor) -> Tensor:
+        # Buffers stay the module's own (MAML refuses training BatchNorm): swapping them in for
+        # themselves would cost a Python call per buffer per forward.
+        prediction = functional_call(self.model, params, (x,), tie_weights=self._tie_weights)
         return checked_loss(self.loss_fn, prediction, y)
 
-    def _adapt(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
-               steps: int) -> dict[str, Tensor]:
+    def _adapt(self, params: dict[str, Tensor], xs: Tensor, ys: Tensor, steps: int) -> dict[str, Tensor]:
         for _ in range(steps):
-            grads = grad(self._loss)(params, buffers, xs, ys)
+            grads = grad(self._loss)(params, xs, ys)
             if self.first_order:
                 grads = {k: g.detach() for k, g in grads.items()}
-            params = {k: p - self.inner_lr * grads[k] for k, p in params.items()}
+            # θ − αg as one add: p − α·g would record a mul and a sub, and their backward a neg too.
+            params = {k: p.add(grads[k], alpha=-self.inner_lr) for k, p in params.items()}
         return params
 
-    def _task_loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
-                   xq: Tensor, yq: Tensor) -> Tensor:
+    def _task_loss(self, params: dict[str, Tensor], xs: Tensor, ys: Tensor, xq: Tensor, yq: Tensor) -> Tensor:
         """One task's query loss after adaptation, for ``vmap``."""
-        return self._loss(self._adapt(params, buffers, xs, ys, self.inner_steps), buffers, xq, yq)
+        return self._loss(self._adapt(params, xs, ys, self.inner_steps), xq, yq)
 
-    def _single_task_loss(self, params: dict[str, Tensor], buffers: dict[str, Tensor], xs: Tensor, ys: Tensor,
-                          xq: Tensor, yq: Tensor) -> Tensor:
+    def _single_task_loss(self, params: dict[str, Tensor], xs: Tensor, ys: Tensor, xq: Tensor, yq: Tensor
+                          ) -> Tensor:
         """``_task_loss`` for one task with ``torch.autograd.grad``: without vmap's batching there
-        is nothing for ``torch.func.grad``'s wrappers to buy, and they cost a third more time."""
+        is nothing for ``torch.func.grad``'s wrappers to buy, and they cost a third more time on a
+        dispatch-bound model."""
         names, fast = list(params), list(params.values())
         for _ in range(self.inner_steps):
-            loss = self._loss(dict(zip(names, fast)), buffers, xs, ys)
+            loss = self._loss(dict(zip(names, fast)), xs, ys)
             grads = torch.autograd.grad(loss, fast, create_graph=not self.first_order, allow_unused=True,
                                         materialize_grads=True)
-            fast = [p - self.inner_lr * g for p, g in zip(fast, grads)]
-        return self._loss(dict(zip(names, fast)), buffers, xq, yq)
+            # Per tensor: torch._foreach_add is faster here but its backward keeps every g alive.
+            fast = [p.add(g, alpha=-self.inner_lr) for p, g in zip(fast, grads)]
+        return self._loss(dict(zip(names, fast)), xq, yq)
 
     def params(self) -> dict[str, Tensor]:
         return {n: p for n, p in self.model.named_parameters() if p.requires_grad}
@@ -139,8 +142,7 @@ class MAML:
         support = check_tasks(support, "support", task_dim=False)
         steps = self.inner_steps if steps is None else check_count("steps", steps)
         params = self.params() if params is None else params
-        buffers = dict(self.model.named_buffers())
-        return self._adapt(params, buffers, *support, steps)
+        return self._adapt(params, *support, steps)
 
     def meta_loss(self, params: dict[str, Tensor], support: tuple[Tensor, Tensor],
                   query: tuple[Tensor, Tensor]) -> Tensor:
@@ -152,11 +154,10 @@ class MAML:
         """
         support, query = check_support_query(support, query)
         check_no_training_batchnorm(self.model, "MAML")
-        buffers = dict(self.model.named_buffers())  # looked up once, not at every inner step
-        per_task = vmap(self._task_loss, in_dims=(None, None, 0, 0, 0, 0),
+        per_task = vmap(self._task_loss, in_dims=(None, 0, 0, 0, 0),
                         chunk_size=self.chunk_size if isinstance(self.chunk_size, int) else None,
                         randomness=self.randomness)
-        return per_task(params, buffers, *support, *query).mean()
+        return per_task(params, *support, *query).mean()
 
     def step(self, support: tuple[Tensor, Tensor], query: tuple[Tensor, Tensor]) -> Tensor:
         """Mean meta loss over K tasks; its gradient is accumulated into ``model.parameters()``.
@@ -167,18 +168,17 @@ class MAML:
         support, query = check_support_query(support, query)
         check_no_training_batchnorm(self.model, "MAML")
         params = self.params()
-        buffers = dict(self.model.named_buffers())
         tasks = support[0].shape[0]
         chunk = self.tasks_per_chunk(tasks)
-        per_task = vmap(self._task_loss, in_dims=(None, None, 0, 0, 0, 0), randomness=self.randomness)
+        per_task = vmap(self._task_loss, in_dims=(None, 0, 0, 0, 0), randomness=self.randomness)
         total = None
         for start in range(0, tasks, chunk):
             s = slice(start, start + chunk)
             if chunk == 1:
-                loss = self._single_task_loss(params, buffers, support[0][start], support[1][start],
-                                              query[0][start], query[1][start])
+                loss = self._single_task_loss(params, support[0][start], support[1][start], query[0][start],
+                                              query[1][start])
             else:
-                loss = per_task(params, buffers, support[0][s], support[1][s], query[0][s], query[1][s]).sum()
+                loss = per_task(params, support[0][s], support[1][s], query[0][s], query[1][s]).sum()
             (loss / tasks).backward()
             total = loss.detach() if total is None else total + loss.detach()
         return total / tasks
