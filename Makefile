@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DOCS_STAMP := $(VENV)/.docs-installed
 
-.PHONY: test demo bench lint docs clean
+.PHONY: test test-fast demo bench lint docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,10 @@ lint: $(STAMP)
 
 test: lint
 	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q
+
+# The development loop: everything but the tests marked slow (real training runs, subprocesses).
+test-fast: lint
+	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q -m "not slow"
 
 # The site (mkdocs.yml) into build/site; warnings are errors. The build reads local files only.
 docs: $(DOCS_STAMP)

@@ -7,14 +7,13 @@ import subprocess
 import sys
 
 import pytest
-import torch
 from plyfile import PlyData
 
+import depth_recipes.cli
 from depth_recipes.cli import main
 from depth_recipes.demo import run_demo
-from depth_recipes.recipes.maml import FirstOrderMAML
 
-from .test_recipes import TINY
+from .tiny import TINY
 
 TINY_ARGS = ["model.encoder=test_resnet", "data.train=synthetic/replica", "data.test=[synthetic/va]",
              "data.size=[32,32]", "device=cpu",
@@ -115,45 +114,42 @@ def test_export_pointcloud(run_dir, tmp_path, capsys):
     assert "Invalid --index 99" in error_line(capsys)
 
 
+@pytest.mark.slow
 def test_demo_writes_tables_and_a_self_contained_report(tmp_path):
     tiny = {**TINY, "data.test": ["synthetic/va", "synthetic/nyu"],
             "data.options": {**TINY["data.options"], "synthetic/nyu": {"environments": 2, "views_per_environment": 3}},
             "meta.batch_size": 4, "train.batch_size": 4}
-    summary = run_demo(tmp_path, overrides=tiny, progress=False, panels=2)
+    summary = run_demo(tmp_path, overrides=tiny, panels=2)
     for test in ("synthetic/va", "synthetic/nyu"):
         assert f"synthetic/replica → {test}" in summary
     assert "+Meta (meta_init) vs DSL, compute-matched, Δ%" in summary
     assert (tmp_path / "tables.md").read_text().strip() == summary.strip()
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 2 and "<table>" in html and "http" not in html
-    assert {p.name for p in tmp_path.iterdir()} >= {"supervised", "supervised_matched", "meta_init"}
-    matched = json.loads((tmp_path / "supervised_matched" / "results.json").read_text())
-    assert matched and "epochs: 3" in (tmp_path / "supervised_matched" / "config.yaml").read_text()  # 1·2 + 1
+    assert "+Meta (meta_init) vs DSL, Δ%" in html
+    cells = {p.name.split("__")[0]: p for p in (tmp_path / "cells").iterdir()}
+    assert set(cells) == {"supervised", "supervised_matched", "meta_init"}
+    matched = json.loads((cells["supervised_matched"] / "results.json").read_text())
+    assert "epochs: 3" in (cells["supervised_matched"] / "config.yaml").read_text()  # 1·2 + 1 (L = 2)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["DSL, compute-matched"] == matched and set(saved) == {"DSL", "DSL, compute-matched",
+                                                                      "+Meta (meta_init)"}
+    mtime = (cells["meta_init"] / "model.safetensors").stat().st_mtime_ns
+    assert run_demo(tmp_path, overrides=tiny, panels=2) == summary  # a rerun reuses the runs
+    assert (cells["meta_init"] / "model.safetensors").stat().st_mtime_ns == mtime
 
 
-def test_first_order_maml_step_is_the_query_gradient_at_the_adapted_weights():
-    torch.manual_seed(0)
-    model = torch.nn.Linear(3, 1)
-    x, y = torch.randn(8, 3), torch.randn(8, 1)
-    start = [p.detach().clone() for p in model.parameters()]
+def test_unexpected_errors_raise_with_their_traceback(monkeypatch):
+    def broken():
+        raise KeyError("a bug, not bad input")
 
-    def loss_fn(batch):
-        return ((model(batch["x"]) - batch["y"]) ** 2).mean()
+    monkeypatch.setattr(depth_recipes.cli, "list_recipes", broken)
+    with pytest.raises(KeyError, match="a bug"):
+        main(["list"])
 
-    alpha, beta, steps = 0.1, 0.5, 2
-    FirstOrderMAML(list(model.parameters()), steps, alpha, beta).step(model, loss_fn, {"x": x, "y": y})
 
-    params = [p.clone().requires_grad_() for p in start]
-
-    def loss_at(ps, xs, ys):
-        return ((xs @ ps[0].T + ps[1] - ys) ** 2).mean()
-
-    adapted = params
-    for _ in range(steps):  # the support half: the first 4 samples
-        grads = torch.autograd.grad(loss_at(adapted, x[:4], y[:4]), adapted)
-        adapted = [p - alpha * g for p, g in zip(adapted, grads)]
-    adapted = [p.detach().requires_grad_() for p in adapted]
-    query_grads = torch.autograd.grad(loss_at(adapted, x[4:], y[4:]), adapted)
-    expected = [s - beta * alpha * steps * g for s, g in zip(start, query_grads)]
-    for p, e in zip(model.parameters(), expected):
-        torch.testing.assert_close(p.detach(), e)
+def test_bad_dataset_options_exit_2_with_one_line(tmp_path, capsys):
+    options = "data.options={synthetic/replica: {views_per_environment: 0}}"
+    assert main(["run", "supervised", "--out", str(tmp_path / "run"), *TINY_ARGS, options]) == 2
+    line = error_line(capsys)
+    assert "Dataset synthetic/replica (train): Invalid views_per_environment: 0" in line

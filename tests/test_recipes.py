@@ -1,4 +1,5 @@
-"""The recipes end to end on a tiny encoder: run folders, resume, determinism, configs."""
+"""The recipes end to end on a tiny encoder: run folders, resume (mid-stage and at every stage
+boundary), determinism, configs, the stage runners' logged columns."""
 
 from __future__ import annotations
 
@@ -16,33 +17,29 @@ import torch
 from safetensors.torch import load_file
 
 from depth_recipes import DepthNet
-from depth_recipes.recipes import ConfigError, compute_matched_overrides, create_recipe, list_recipes
-from depth_recipes.recipes.config import config_to_yaml, load_config
+from depth_recipes.recipes import ConfigError, Stage, compute_matched_overrides, create_recipe, list_recipes
+from depth_recipes.recipes.config import MetaConfig, config_to_yaml, load_config
 from depth_recipes.train import RunFolder
+from depth_recipes.training import ReptileStage, stage_runner
 
-# test_resnet: timm's 0.4M-parameter ResNet; 32 × 32 renders of a 3-room replica.
-TINY = {
-    "model.encoder": "test_resnet",
-    "data.train": "synthetic/replica",
-    "data.test": ["synthetic/va"],
-    "data.size": [32, 32],
-    "data.options": {"synthetic/replica": {"environments": 3, "views_per_environment": 8},
-                     "synthetic/va": {"environments": 2, "views_per_environment": 3}},
-    "meta.epochs": 1, "meta.batch_size": 4, "meta.inner_steps": 2,
-    "pretrain.epochs": 1, "pretrain.batch_size": 4,
-    "train.epochs": 1, "train.batch_size": 4,
-    "grad_accum.epochs": 1, "grad_accum.steps": 2,
-    "checkpoint_every": 3,
-    "device": "cpu",
-}
+from .tiny import TINY
+
 RECIPES = ["supervised", "meta_only", "meta_init", "pretrain", "grad_accum", "maml"]
 STAGES = {"supervised": ["supervised"], "meta_only": ["meta"], "meta_init": ["meta", "supervised"],
           "pretrain": ["pretrain", "supervised"], "grad_accum": ["pretrain", "supervised"],
           "maml": ["meta", "supervised"]}
 
 
+MULTI_STAGE = ["meta_init", "pretrain", "grad_accum", "maml"]  # grad_accum: setting 1
+
+
 def run(name, out, **overrides):
     return create_recipe(name, overrides={**TINY, **overrides}).run(out, progress=False)
+
+
+def same_weights(a: Path, b: Path) -> bool:
+    first, second = load_file(a / "model.safetensors"), load_file(b / "model.safetensors")
+    return first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
 
 
 def test_registry_lists_the_papers_recipes():
@@ -51,10 +48,11 @@ def test_registry_lists_the_papers_recipes():
         create_recipe("meta-init")
 
 
-@pytest.mark.parametrize("name", RECIPES)
-def test_recipe_end_to_end(tmp_path, name):
-    results = run(name, tmp_path)
-    folder = RunFolder(tmp_path)
+@pytest.mark.parametrize("name", [n if n == "supervised" else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in RECIPES])
+def test_recipe_end_to_end(tiny_run, name):
+    folder = RunFolder(tiny_run(name))
+    results = create_recipe(name, overrides=TINY).run(folder.path, progress=False)  # finished: read back
     assert folder.finished
     assert load_config(folder.config).recipe == name
     rows = folder.read_metrics()
@@ -69,8 +67,45 @@ def test_recipe_end_to_end(tmp_path, name):
     net = DepthNet("test_resnet")
     net.load_state_dict(load_file(folder.weights))
     assert all(torch.equal(v, checkpoint["model"][k]) for k, v in net.state_dict().items())
+    assert checkpoint["progress"]["stage"] == len(STAGES[name]) and checkpoint["optimizer"] is None
 
 
+@pytest.mark.slow
+def test_meta_rows_carry_the_inner_trajectorys_columns(tiny_run):
+    rows = [r for r in RunFolder(tiny_run("meta_init")).read_metrics() if r["stage"] == "meta"]
+    assert rows and all({"loss", "loss_first", "loss_last", "loss_drop", "explore_distance"} <= set(r) for r in rows)
+    for r in rows:
+        assert r["loss_drop"] == pytest.approx(1 - r["loss_last"] / r["loss_first"])
+        assert r["explore_distance"] > 0
+
+
+def test_explore_distance_is_the_inner_trajectorys_displacement():
+    """With meta_lr β the meta step moves θ⁰ by β(θᴸ − θ⁰): ‖Δθ⁰‖ / β is ‖θᴸ − θ⁰‖."""
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    settings = MetaConfig(inner_steps=3, inner_lr=0.1, meta_lr=0.25, batch_size=4)
+    stage = Stage("meta", "reptile", 1, settings)
+    assert stage_runner(stage) is ReptileStage
+
+    def loss(net, batch):
+        return torch.nn.functional.mse_loss(net(batch["x"]), batch["y"])
+
+    runner = ReptileStage(stage, model, loss, updates=2, seed=0)
+    batches = [{"x": torch.randn(4, 3), "y": torch.randn(4, 1)} for _ in range(2)]
+    for batch in batches:
+        start = [p.detach().clone() for p in model.parameters()]
+        (row,) = list(runner.updates(model, [batch]))
+        moved = sum(float((p.detach() - s).pow(2).sum()) for p, s in zip(model.parameters(), start, strict=True)) ** 0.5
+        assert row["explore_distance"] == pytest.approx(moved / settings.meta_lr, rel=1e-5)
+        assert row["loss_drop"] == pytest.approx(1 - row["loss_last"] / row["loss_first"])
+
+
+def test_stage_kinds_are_checked():
+    with pytest.raises(ValueError, match="Invalid stage kind: 'maml' \\(valid: supervised, reptile, fomaml\\)"):
+        Stage("meta", "maml", 1, MetaConfig())
+
+
+@pytest.mark.slow
 def test_grad_accum_setting_2_accumulates_inside_dsl(tmp_path):
     recipe = create_recipe("grad_accum", overrides={**TINY, "grad_accum.setting": 2})
     (stage,) = recipe.stages()
@@ -80,25 +115,24 @@ def test_grad_accum_setting_2_accumulates_inside_dsl(tmp_path):
     assert [r["step"] for r in rows] == [2, 4]  # 2 train rooms × 8 views: 4 batches of 4, 2 per update
 
 
-def test_same_config_and_seed_give_bit_identical_weights(tmp_path):
-    run("meta_init", tmp_path / "a")
+@pytest.mark.slow
+def test_same_config_and_seed_give_bit_identical_weights(tiny_run, tmp_path):
     run("meta_init", tmp_path / "b")
-    other = run("meta_init", tmp_path / "c", seed=1)
-    a, b, c = (load_file(tmp_path / n / "model.safetensors") for n in "abc")
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    assert not all(torch.equal(a[k], c[k]) for k in a)
-    assert other
+    run("meta_init", tmp_path / "c", seed=1)
+    assert same_weights(tiny_run("meta_init"), tmp_path / "b")
+    assert not same_weights(tiny_run("meta_init"), tmp_path / "c")
 
 
-def test_finished_folder_trains_nothing(tmp_path):
-    first = run("supervised", tmp_path)
-    mtime = (tmp_path / "model.safetensors").stat().st_mtime_ns
-    assert run("supervised", tmp_path) == first
-    assert (tmp_path / "model.safetensors").stat().st_mtime_ns == mtime
+def test_finished_folder_trains_nothing(tiny_run):
+    folder = tiny_run("supervised")
+    first = json.loads((folder / "results.json").read_text())
+    mtime = (folder / "model.safetensors").stat().st_mtime_ns
+    assert run("supervised", folder) == first
+    assert (folder / "model.safetensors").stat().st_mtime_ns == mtime
 
 
-def test_run_folder_of_another_recipe_or_config_is_refused(tmp_path):
-    run("supervised", tmp_path)
+def test_run_folder_of_another_recipe_or_config_is_refused(tiny_run_copy):
+    tmp_path = tiny_run_copy("supervised")
     with pytest.raises(ConfigError, match="holds a run of recipe 'supervised'"):
         run("meta_init", tmp_path)
     (tmp_path / "results.json").unlink()  # unfinished: the config must match to resume
@@ -106,6 +140,7 @@ def test_run_folder_of_another_recipe_or_config_is_refused(tmp_path):
         run("supervised", tmp_path, seed=5)
 
 
+@pytest.mark.slow
 def test_authors_preset(tmp_path):
     recipe = create_recipe("meta_only", preset="authors", overrides=TINY)
     config = recipe.config
@@ -120,6 +155,7 @@ def test_authors_preset(tmp_path):
     assert len(RunFolder(tmp_path).read_metrics()) == 16 // 4 // 2  # fresh: L batches per meta-iteration
 
 
+@pytest.mark.slow
 def test_cosine_schedule_anneals_to_min_lr(tmp_path):
     run("supervised", tmp_path, **{"train.schedule": "cosine", "train.min_lr": 1e-5, "train.epochs": 2})
     lrs = [r["lr"] for r in RunFolder(tmp_path).read_metrics()]  # the lr each update used
@@ -153,7 +189,7 @@ def test_compute_matched_overrides():
     ({"train.epochs": "many"}, "Invalid value for train.epochs"),
     ({"data.train": "synthetic/mars"}, "Unknown dataset 'synthetic/mars'; valid: "),
     ({"meta.mode": "other"}, "Invalid meta.mode: 'other' \\(valid: same, fresh\\)"),
-    ({"preset": "mine"}, "Invalid preset: 'mine' \\(valid: paper, authors\\)"),
+    ({"preset": "mine"}, "Invalid preset: 'mine' \\(valid: paper, authors"),
     ({"data.size": [64]}, "Invalid data.size"),
     ({"meta.inner_steps": 0}, "Invalid meta.inner_steps: 0"),
     ({"train.optimizer": "lion"}, "valid: adamw, adam, sgd"),
@@ -204,6 +240,7 @@ def _wait_for_meta_checkpoint(folder: Path, process: subprocess.Popen, timeout: 
     raise AssertionError("no checkpoint inside the meta stage")
 
 
+@pytest.mark.slow
 def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
     overrides = {**TINY, "meta.epochs": 2, "checkpoint_every": 2, "meta.augment": True,  # its RNG resumes too
                  "data.options": {**TINY["data.options"],
@@ -224,17 +261,60 @@ def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
     assert not RunFolder(killed).finished
     subprocess.run([sys.executable, str(script), str(killed)], env=env, check=True)
 
-    a, b = load_file(reference / "model.safetensors"), load_file(killed / "model.safetensors")
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert same_weights(reference, killed)
     assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()
     assert json.loads((killed / "results.json").read_text()) == json.loads((reference / "results.json").read_text())
 
 
-def test_workers_give_the_same_run(tmp_path):
-    run("meta_init", tmp_path / "main")
+KILL_AT_BOUNDARY = """
+import os, signal, sys
+from depth_recipes.recipes import create_recipe
+from depth_recipes.training import RunFolder
+
+boundary = int(sys.argv[2])
+save = RunFolder.save_checkpoint
+
+
+def save_then_die(self, state):  # SIGKILL right after the checkpoint that starts stage `boundary`
+    save(self, state)
+    if state["progress"] == {{"stage": boundary, "epoch": 0, "update": 0, "step": 0}}:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+RunFolder.save_checkpoint = save_then_die
+create_recipe({name!r}, overrides={overrides!r}).run(sys.argv[1], progress=False)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MULTI_STAGE)
+def test_sigkill_at_every_stage_boundary_resumes_bit_identical(tiny_run, tmp_path, name):
+    """A kill right after a stage-boundary checkpoint (which holds no optimizer state) loses
+    nothing: the rerun starts the next stage afresh and ends as the uninterrupted run. The kill
+    points are the stage changes in the reference run's own metrics.jsonl, and the end of the
+    last stage (before the final evaluation)."""
+    reference = RunFolder(tiny_run(name))
+    stages = list(dict.fromkeys(r["stage"] for r in reference.read_metrics() if r["stage"] != "eval"))
+    assert stages == STAGES[name]
+    script = tmp_path / "kill.py"
+    script.write_text(KILL_AT_BOUNDARY.format(name=name, overrides=TINY))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for boundary in range(1, len(stages) + 1):
+        killed = RunFolder(tmp_path / f"killed-at-{boundary}")
+        done = subprocess.run([sys.executable, str(script), str(killed.path), str(boundary)], env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
+        assert torch.load(killed.checkpoint, weights_only=True)["optimizer"] is None and not killed.finished
+        run(name, killed.path)  # the same command again
+        assert same_weights(reference.path, killed.path), boundary
+        assert killed.read_metrics() == reference.read_metrics()
+        assert killed.read_results() == reference.read_results()
+
+
+@pytest.mark.slow
+def test_workers_give_the_same_run(tiny_run, tmp_path):
     run("meta_init", tmp_path / "workers", **{"data.num_workers": 2})
-    a, b = (load_file(tmp_path / n / "model.safetensors") for n in ("main", "workers"))
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert same_weights(tiny_run("meta_init"), tmp_path / "workers")
 
 
 def test_imagenet_init_through_pretrained_path(tmp_path):
@@ -248,6 +328,7 @@ def test_imagenet_init_through_pretrained_path(tmp_path):
     assert torch.equal(trained["encoder.conv1.0.weight"], encoder.state_dict()["conv1.0.weight"])
 
 
+@pytest.mark.slow
 def test_periodic_evaluation_and_tensorboard(tmp_path):
     run("supervised", tmp_path, **{"train.epochs": 2, "eval_every": 1})
     evals = [r for r in RunFolder(tmp_path).read_metrics() if r["stage"] == "eval"]
