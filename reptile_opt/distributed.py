@@ -3,12 +3,11 @@
 Local mode is the local-SGD family (Stich 2019, "Local SGD converges fast and communicates
 little"; Lin et al. 2020, "Don't use large mini-batches, use local SGD"), and with an outer
 Nesterov optimizer DiLoCo (Douillard et al. 2023): each rank takes its L inner steps on its own
-tasks without communicating, then the explored weights are averaged,
+tasks without communicating, then the explored weights are averaged over the R ranks,
 
-.. math::
-    \\bar\\theta^L = \\frac{1}{R} \\sum_{r=1}^{R} \\theta^L_r,
+    θ̄ᴸ = (1/R) Σ_r θᴸ_r,
 
-and every rank takes the same meta step toward :math:`\\bar\\theta^L`. One all-reduce per
+and every rank takes the same meta step toward θ̄ᴸ. One all-reduce per
 meta-iteration instead of DDP's one per inner step: L× fewer, of the same size.
 """
 

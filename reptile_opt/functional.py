@@ -1,7 +1,6 @@
-"""Functional form of the Reptile meta update, on lists of tensors.
+"""Functional form of the Reptile meta update, on lists of tensors:
 
-.. math::
-    \\theta_{meta} \\leftarrow \\theta_{meta} + \\beta\\,(\\theta^L - \\theta_{meta})
+    θ_meta ← θ_meta + β (θᴸ − θ_meta),
 
 computed as ``lerp`` so that β = 0 and β = 1 are exact (the identity and θᴸ). The single-tensor
 path is the reference; the foreach path is tested equal to it bit for bit.
@@ -33,12 +32,12 @@ def reptile_update(
     """Move ``meta_params`` in place toward ``explored_params`` by ``meta_lr``.
 
     Args:
-        meta_params: the slow weights θ_meta, updated in place.
-        explored_params: the weights θᴸ reached by the inner loop (read only).
+        meta_params: the meta weights θ_meta, updated in place.
+        explored_params: the explored weights θᴸ reached by the inner loop (read only).
         meta_lr: β ≥ 0. β = 1 copies θᴸ, β = 0 leaves θ_meta unchanged.
         foreach: use the multi-tensor kernel; ``None`` (default) uses it wherever the tensors
             (on one device, native tensor types) take it, CPU included: see
-            :func:`default_foreach`.
+            [`default_foreach`][reptile_opt.functional.default_foreach].
     """
     meta_lr = check_rate("meta_lr", meta_lr)
     if len(meta_params) != len(explored_params):
@@ -94,8 +93,8 @@ def all_finite(tensors: Sequence[Tensor]) -> bool:
 
     One fused multi-tensor norm (a single kernel on CUDA) and one host sync. A norm can
     overflow for large finite values, so a non-finite norm is confirmed tensor by tensor.
-    The meta step uses the faster :func:`found_non_finite_` on the weights it is about to
-    overwrite anyway.
+    The meta step uses the faster [`found_non_finite_`][reptile_opt.functional.found_non_finite_]
+    on the weights it is about to overwrite anyway.
     """
     if not tensors:
         return True

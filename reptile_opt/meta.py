@@ -2,9 +2,7 @@
 
 Reptile's meta step is SGD with learning rate β on the pseudo-gradient θ_meta − θᴸ:
 
-.. math::
-    \\theta_{meta} \\leftarrow \\theta_{meta} - \\beta\\,(\\theta_{meta} - \\theta^L)
-    = \\mathrm{lerp}(\\theta_{meta}, \\theta^L, \\beta).
+    θ_meta ← θ_meta − β (θ_meta − θᴸ) = lerp(θ_meta, θᴸ, β).
 
 ``LerpSGD`` computes it as that lerp, one ``torch._foreach_lerp_`` per param group, so it needs
 no pseudo-gradient buffers, and β = 0 and β = 1 are exact (the identity and θᴸ). It is a real

@@ -6,8 +6,7 @@ with the pseudo-gradient θ_meta − θᴸ, and the model is put on the new meta
 default meta optimizer, ``LerpSGD(lr=β)`` (SGD on the pseudo-gradient), that step is the
 interpolation
 
-.. math::
-    \\theta_{meta} \\leftarrow \\theta_{meta} + \\beta\\,(\\theta^L - \\theta_{meta}).
+    θ_meta ← θ_meta + β (θᴸ − θ_meta).
 """
 
 from __future__ import annotations

@@ -24,6 +24,14 @@ Params = dict[str, Tensor]
 
 
 class FunctionalOptimizer(NamedTuple):
+    """A pure inner optimizer: ``state = init(params)``, ``params, state = update(grads, state, params)``.
+
+    ``params`` and ``grads`` are dicts of tensors keyed by parameter name (what
+    ``torch.func.functional_call`` takes); nothing is changed in place, so one optimizer runs
+    per task under ``vmap`` and is differentiated through under ``grad``. Build one with
+    `sgd` or `adam`, or write your own pair of functions.
+    """
+
     init: Callable[[Params], Any]
     update: Callable[[Params, Any, Params], tuple[Params, Any]]
 
