@@ -20,8 +20,8 @@ import torch
 from torch import Tensor
 from torch.optim import SGD, Optimizer
 
-from ._checks import check_bool, check_count, check_rate
-from ._wrapper import WrappedOptimizer, check_inner
+from ._checks import check_bool, check_built_meta_optimizer, check_count, check_meta_optimizer_factory, check_rate
+from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
 
 __all__ = ["FirstOrderMAML"]
 
@@ -67,27 +67,15 @@ class FirstOrderMAML(WrappedOptimizer):
         reset_inner_state: bool = False,
     ) -> None:
         check_inner(inner)
-        if any(isinstance(o, FirstOrderMAML) for o in _wrapped_chain(inner)):
+        if any(isinstance(o, FirstOrderMAML) for o in wrapped_chain(inner)):
             raise TypeError("Invalid inner optimizer: a FirstOrderMAML cannot be nested in another")
         inner_steps = check_count("inner_steps", inner_steps)
         meta_lr = check_rate("meta_lr", meta_lr)
         check_bool("reset_inner_state", reset_inner_state)
-        if isinstance(meta_optimizer, Optimizer):
-            raise TypeError(
-                f"Invalid meta_optimizer: got an optimizer instance ({type(meta_optimizer).__name__}); "
-                "pass a factory params -> Optimizer, e.g. functools.partial(torch.optim.Adam, lr=1e-3)"
-            )
-        if meta_optimizer is not None and not callable(meta_optimizer):
-            raise TypeError(f"Invalid meta_optimizer: {meta_optimizer!r} is not callable")
+        check_meta_optimizer_factory(meta_optimizer)
         groups = [{"params": list(group["params"])} for group in inner.param_groups]
-        meta = SGD(groups, lr=meta_lr) if meta_optimizer is None else meta_optimizer(groups)
-        if not isinstance(meta, Optimizer):
-            raise TypeError(f"Invalid meta_optimizer: the factory returned {type(meta).__name__}, "
-                            "not a torch.optim.Optimizer")
-        if [[id(p) for p in g["params"]] for g in meta.param_groups] != \
-                [[id(p) for p in g["params"]] for g in groups]:
-            raise ValueError("Invalid meta_optimizer: the factory must build the optimizer over the param "
-                             "groups it is given (the inner optimizer's parameters), unchanged")
+        meta = SGD(groups, lr=meta_lr) if meta_optimizer is None else \
+            check_built_meta_optimizer(meta_optimizer(groups), groups)
         self.inner_steps = inner_steps
         self.reset_inner_state = reset_inner_state
         self.meta_optimizer = meta
@@ -169,8 +157,3 @@ class FirstOrderMAML(WrappedOptimizer):
         return (f"FirstOrderMAML(inner={type(self.inner).__name__}, inner_steps={self.inner_steps}, "
                 f"meta_optimizer={type(self.meta_optimizer).__name__})")
 
-
-def _wrapped_chain(optimizer: Optimizer) -> Iterator[Optimizer]:
-    while optimizer is not None:
-        yield optimizer
-        optimizer = getattr(optimizer, "inner", None)
