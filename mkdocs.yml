@@ -6,6 +6,10 @@ docs_dir: docs
 site_dir: build/site
 use_directory_urls: false
 
+# The content column is widened (and long code lines wrap) in docs/stylesheets/extra.css.
+extra_css:
+  - stylesheets/extra.css
+
 theme:
   name: material
   features:
@@ -58,6 +62,7 @@ nav:
       - ReptileOptimizer: reptile_optimizer.md
       - Fine-grained tasks: tasks.md
       - The func layer: func.md
+      - Property-testing your loop: testing.md
       - Integrations: integrations.md
       - Migration guides: migration.md
       - Comparison with other libraries: comparison.md
