@@ -112,12 +112,12 @@ class MAML:
         dispatch-bound model."""
         names, fast = list(params), list(params.values())
         for _ in range(self.inner_steps):
-            loss = self._loss(dict(zip(names, fast)), xs, ys)
+            loss = self._loss(dict(zip(names, fast, strict=True)), xs, ys)
             grads = torch.autograd.grad(loss, fast, create_graph=not self.first_order, allow_unused=True,
                                         materialize_grads=True)
             # Per tensor: torch._foreach_add is faster here but its backward keeps every g alive.
-            fast = [p.add(g, alpha=-self.inner_lr) for p, g in zip(fast, grads)]
-        return self._loss(dict(zip(names, fast)), xq, yq)
+            fast = [p.add(g, alpha=-self.inner_lr) for p, g in zip(fast, grads, strict=True)]
+        return self._loss(dict(zip(names, fast, strict=True)), xq, yq)
 
     def params(self) -> dict[str, Tensor]:
         return {n: p for n, p in self.model.named_parameters() if p.requires_grad}
