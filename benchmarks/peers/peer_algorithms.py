@@ -10,8 +10,9 @@ of one meta-iteration (L inner steps and, where the algorithm has one, its meta 
   by ``FineGrainedTasks(mode="same")``, the paper's deep-copy pseudo-code and a learn2learn-style
   per-task deep-copy loop (``examples/vision/reptile_miniimagenet.py`` written out by hand:
   learn2learn itself does not build on Python 3.11).
-* second-order MAML: ``reptile_opt.func.MAML`` (vmapped over tasks), higher and TorchOpt
-  (task by task), and a reference with ``torch.autograd.grad(create_graph=True)``.
+* second-order MAML: ``reptile_opt.func.MAML`` (its default, and both of its modes: one task
+  at a time, every task vmapped at once), higher and TorchOpt (task by task), and a reference
+  with ``torch.autograd.grad(create_graph=True)``.
 """
 
 from __future__ import annotations
@@ -234,10 +235,20 @@ def reptile_reference(model: nn.Module, loss_fn: LossFn, batches: list, lr: floa
 # Second-order MAML: one step = the mean query loss over K tasks after L inner SGD steps on each
 # task's support set, and its backward to model.parameters(). Tasks are shaped [K, n, ...].
 
-def maml_ours(model, loss, support, query, inner_steps, lr):
+def maml_ours(model, loss, support, query, inner_steps, lr, chunk_size="auto"):
     from reptile_opt.func import MAML
 
-    MAML(model, loss, inner_steps=inner_steps, inner_lr=lr).step(support, query)
+    MAML(model, loss, inner_steps=inner_steps, inner_lr=lr, chunk_size=chunk_size).step(support, query)
+
+
+def maml_ours_one_task_at_a_time(model, loss, support, query, inner_steps, lr):
+    """The memory-bounded mode: each task adapted, backpropagated and freed before the next."""
+    maml_ours(model, loss, support, query, inner_steps, lr, chunk_size=1)
+
+
+def maml_ours_all_at_once(model, loss, support, query, inner_steps, lr):
+    """Every task vmapped in one graph and one backward."""
+    maml_ours(model, loss, support, query, inner_steps, lr, chunk_size=None)
 
 
 def maml_higher(model, loss, support, query, inner_steps, lr):
@@ -266,7 +277,9 @@ def maml_torchopt(model, loss, support, query, inner_steps, lr):
 
 
 MAML_IMPLEMENTATIONS = {
-    "reptile_opt func.MAML (vmap)": (maml_ours, None),
+    "reptile_opt func.MAML (default, chunk_size='auto')": (maml_ours, None),
+    "reptile_opt func.MAML (chunk_size=1)": (maml_ours_one_task_at_a_time, None),
+    "reptile_opt func.MAML (chunk_size=None)": (maml_ours_all_at_once, None),
     "higher (innerloop_ctx)": (maml_higher, "higher"),
     "TorchOpt (MetaSGD)": (maml_torchopt, "torchopt"),
 }

@@ -235,9 +235,12 @@ def main() -> None:
             out += mode_section("same", SAME, workload, clock, "ReptileOptimizer, same") + [""]
     if "maml" in sections:
         out += ["### Second-order MAML against higher and TorchOpt", "",
-                "`reptile_opt.func.MAML` (`torch.func`, vmapped over tasks) against higher's "
-                "`innerloop_ctx` and TorchOpt's `MetaSGD` (task by task, as their documentation "
-                "writes it; the loops of bench_maml.py).", ""]
+                "`reptile_opt.func.MAML` (`torch.func`) against higher's `innerloop_ctx` and TorchOpt's "
+                "`MetaSGD` (task by task, as their documentation writes it; the loops of bench_maml.py). "
+                "func.MAML in its default (`chunk_size='auto'`: every task vmapped at once on the MLP, one "
+                "at a time on DepthNet) and in both of its modes: `chunk_size=1` (each task adapted, "
+                "backpropagated and freed before the next) and `chunk_size=None` (all tasks in one "
+                "vmapped graph).", ""]
         for workload in maml_workloads:
             out += maml_section(workload, clock) + [""]
     out += [f"Load average at the end: {load()}; the whole run took {time.perf_counter() - start:.0f} s."]
