@@ -73,6 +73,7 @@ nav:
       - Datasets: datasets.md
       - Protocols: protocols.md
       - Metrics and geometry: depth.md
+      - Depth-supervised NeRF: nerf.md
   - Measurements:
       - Results: results.md
       - Benchmarks: benchmarks.md

@@ -19,7 +19,9 @@ from depth_recipes.nerf import (
     camera_rays,
     depth_targets,
     importance_samples,
+    load_results,
     load_views,
+    paired_difference,
     parse_depth_sources,
     render_rays,
     render_weights,
@@ -297,3 +299,20 @@ def test_the_field_maps_the_box_to_the_grid():
     assert bool(((rgb >= 0) & (rgb <= 1)).all())
     with pytest.raises(ValueError, match="Invalid scene box"):
         RadianceField(torch.zeros(3), torch.zeros(3))
+
+
+def test_paired_differences_over_folders(tmp_path):
+    for name, (a, b) in {"s0": (20.0, 21.0), "s1": (22.0, 23.0), "s2": (25.0, 26.0)}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps({"dsl": {"psnr": a, "depth_mae": 1.0},
+                                                                   "meta": {"psnr": b, "depth_mae": 1.5}}))
+    results = load_results([tmp_path / n for n in ("s0", "s1", "s2")])
+    same = paired_difference(results, "dsl", "meta", "psnr")
+    assert same["mean"] == pytest.approx(1.0) and same["low"] == pytest.approx(1.0) == same["high"]
+    assert same["wins"] == 3 and same["n"] == 3
+    worse = paired_difference(results, "dsl", "meta", "depth_mae")
+    assert worse["mean"] == pytest.approx(0.5) and worse["wins"] == 0  # a higher error is no win
+    with pytest.raises(ValueError, match="No folder holds both"):
+        paired_difference(results, "dsl", "gt", "psnr")
+    with pytest.raises(FileNotFoundError, match="No NeRF results"):
+        load_results([tmp_path / "nowhere"])

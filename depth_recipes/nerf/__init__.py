@@ -10,6 +10,7 @@ from .experiment import run_nerf
 from .field import RadianceField
 from .rays import box_bounds, camera_rays, importance_samples, stratified_samples
 from .render import composite, render_rays, render_weights
+from .summary import load_results, paired_difference
 from .supervision import DepthSource, depth_targets, parse_depth_sources, true_distance
 from .train import NerfSettings, evaluate_field, render_views, scene_rays, train_field
 from .views import SceneViews, load_views, parse_scene
@@ -17,4 +18,4 @@ from .views import SceneViews, load_views, parse_scene
 __all__ = ["HashEncoding", "spherical_harmonics", "RadianceField", "camera_rays", "box_bounds", "stratified_samples",
            "importance_samples", "render_weights", "composite", "render_rays", "DepthSource", "parse_depth_sources",
            "depth_targets", "true_distance", "NerfSettings", "scene_rays", "train_field", "render_views",
-           "evaluate_field", "run_nerf", "SceneViews", "load_views", "parse_scene"]
+           "evaluate_field", "run_nerf", "SceneViews", "load_views", "parse_scene", "load_results", "paired_difference"]
