@@ -1,17 +1,25 @@
-"""Per-meta-iteration wall time of ReptileOptimizer against its alternatives (issue 2).
+"""Per-meta-iteration wall time of ReptileOptimizer against its alternatives.
 
 A 121-tensor MLP (60 × Linear(64, 64) and a bias-free Linear(64, 1) head), batch 4, L = 4 inner
 SGD steps, one thread. Variants run interleaved (A B C D A B C D ...) so that machine noise hits
 all of them alike; we report medians and ratios to plain SGD.
 
     .venv/bin/python benchmarks/bench_meta_step.py [--repeats 40] [--iterations 5] [--breakdown]
-        [--options] [--only NAME,...] [--clock cpu] [--baseline DIR]
+        [--options] [--attempts] [--only NAME,...] [--clock cpu] [--baseline DIR]
+
+``--attempts`` adds the ways of fusing the meta step's three passes (the finiteness check, the
+lerp into the meta weights, the copy back into the model) that were tried, as hand-written meta
+steps after plain SGD: the same kernels as ReptileOptimizer without its bookkeeping, the lerp
+written into θᴸ then copied, and torch.compile (inductor) of the whole step, as one fused pass
+writing both (with and without the check folded in) and of the two foreach calls. Compiling
+them takes a minute or two before the timing starts.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import importlib.util
 import platform
 import statistics
@@ -115,7 +123,94 @@ VARIANTS = {"plain SGD": Plain, "ReptileOptimizer": Reptile, "paper pseudo-code"
 # The meta step's options: the check off, and the two foreach choices forced.
 OPTIONS = {"check_finite=False": ReptileNoCheck, "foreach=True": ReptileForeach,
            "foreach=True, no check": ReptileForeachNoCheck, "foreach=False": ReptileSingleTensor}
-BREAKDOWN = {"Reptile, no meta step": ReptileNoMetaStep}
+BREAKDOWN = {"Reptile without meta step": ReptileNoMetaStep}
+
+
+# --- attempts at fusing the meta step (hand-written after plain SGD, see the docstring) -------
+
+
+def eager_meta_step(meta, explored, beta, check=True):
+    """ReptileOptimizer's kernels: the AMP inf check, one _foreach_lerp_, one _foreach_copy_."""
+    if check:
+        found = torch.zeros(1)
+        torch._amp_foreach_non_finite_check_and_unscale_(explored, found, torch.ones(1))
+        if found.item():
+            raise FloatingPointError("non-finite θᴸ")
+    torch._foreach_lerp_(meta, explored, beta)
+    torch._foreach_copy_(explored, meta)
+
+
+def lerp_into_explored(meta, explored, beta):
+    """θᴸ ← lerp(θᴸ, θ_meta, 1 − β), then one copy into θ_meta: equal only up to rounding."""
+    torch._foreach_lerp_(explored, meta, 1.0 - beta)
+    torch._foreach_copy_(meta, explored)
+
+
+def fused_pass(meta, explored, beta):
+    """One pass writing both, the check folded in: where any θᴸ is not finite both keep θ_meta."""
+    bad = torch.stack([e.isfinite().logical_not().any() for e in explored]).any()
+    for m, e in zip(meta, explored):
+        new = torch.where(bad, m, torch.lerp(m, e, beta))
+        m.copy_(new)
+        e.copy_(new)
+    return bad
+
+
+def fused_pass_no_check(meta, explored, beta):
+    for m, e in zip(meta, explored):
+        new = torch.lerp(m, e, beta)
+        m.copy_(new)
+        e.copy_(new)
+
+
+class HandMetaStep(Plain):
+    """Plain SGD for L steps, then ``meta_step(meta weights, parameters, β)``."""
+
+    meta_step = staticmethod(eager_meta_step)
+    compiled = False
+
+    def __init__(self):
+        super().__init__()
+        self.params = [p.detach() for p in self.model.parameters()]
+        self.meta = [p.clone() for p in self.params]
+        self.step = torch.compile(self.meta_step, fullgraph=True) if self.compiled else self.meta_step
+        if self.compiled:  # compile and check against the eager kernels before any timing
+            meta, explored = [m.clone() for m in self.meta], [p + 0.01 for p in self.params]
+            reference = [m.clone() for m in meta], [e.clone() for e in explored]
+            self.step(meta, explored, META_LR)
+            eager_meta_step(*reference, META_LR)
+            assert all(torch.equal(a, b) for a, b in zip(meta + explored, reference[0] + reference[1]))
+
+    def meta_iteration(self, x, y):
+        super().meta_iteration(x, y)
+        found = self.step(self.meta, self.params, META_LR)
+        if isinstance(found, torch.Tensor) and found.item():
+            raise FloatingPointError("non-finite θᴸ")
+
+
+class HandNoCheck(HandMetaStep):
+    meta_step = staticmethod(functools.partial(eager_meta_step, check=False))
+
+
+class HandLerpIntoExplored(HandMetaStep):
+    meta_step = staticmethod(lerp_into_explored)
+
+
+class CompiledFused(HandMetaStep):
+    meta_step, compiled = staticmethod(fused_pass), True
+
+
+class CompiledFusedNoCheck(HandMetaStep):
+    meta_step, compiled = staticmethod(fused_pass_no_check), True
+
+
+class CompiledForeachNoCheck(HandMetaStep):
+    meta_step, compiled = staticmethod(functools.partial(eager_meta_step, check=False)), True
+
+
+ATTEMPTS = {"hand: check+lerp+copy": HandMetaStep, "hand: lerp+copy": HandNoCheck,
+            "hand: lerp into θᴸ+copy": HandLerpIntoExplored, "compiled: fused+check": CompiledFused,
+            "compiled: fused": CompiledFusedNoCheck, "compiled: foreach lerp+copy": CompiledForeachNoCheck}
 
 
 def baseline_variant(path: str) -> type:
@@ -152,6 +247,8 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true", help="also time Reptile without its meta step")
     parser.add_argument("--options", action="store_true",
                         help="also time ReptileOptimizer with check_finite=False and foreach forced")
+    parser.add_argument("--attempts", action="store_true",
+                        help="also time the attempts at fusing the meta step (compiles for a minute or two)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="cpu: this thread's CPU time (time.thread_time), which leaves out the "
                              "time the process waits for a core on a shared machine")
@@ -167,7 +264,8 @@ def main() -> None:
     clock = time.thread_time if args.clock == "cpu" else time.perf_counter
     x, y = torch.randn(BATCH, 64), torch.randn(BATCH, 1)
     variants = dict(VARIANTS)
-    variants.update({**(OPTIONS if args.options else {}), **(BREAKDOWN if args.breakdown else {})})
+    variants.update({**(OPTIONS if args.options else {}), **(BREAKDOWN if args.breakdown else {}),
+                     **(ATTEMPTS if args.attempts else {})})
     if args.baseline:
         variants["baseline ReptileOptimizer"] = baseline_variant(args.baseline)
     if args.only:
@@ -193,10 +291,10 @@ def main() -> None:
           f"{args.repeats} interleaved repeats of {args.iterations} meta-iterations")
     base = statistics.median(times["plain SGD"])
     reptile = statistics.median(times["ReptileOptimizer"])
-    print(f"{'variant':24s} {'median ms':>10s} {'/ plain':>8s} {'Reptile / this':>15s}")
+    print(f"{'variant':28s} {'median ms':>10s} {'/ plain':>8s} {'Reptile / this':>15s}")
     for name, ts in times.items():
         med = statistics.median(ts)
-        print(f"{name:24s} {med * 1e3:10.3f} {med / base:8.3f} {reptile / med:15.3f}")
+        print(f"{name:28s} {med * 1e3:10.3f} {med / base:8.3f} {reptile / med:15.3f}")
     held, model_bytes = extra_bytes(runners["ReptileOptimizer"].opt)
     print(f"memory held by the default meta step: {held} bytes = {held / model_bytes:.3f} × parameters")
 

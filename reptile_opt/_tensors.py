@@ -10,6 +10,8 @@ from torch import Tensor
 from torch.optim import Optimizer
 from torch.utils._foreach_utils import _has_foreach_support
 
+from .functional import on_device
+
 __all__ = ["Layout", "common_device_and_dtype", "copy_", "drop_non_finite_state", "layout",
            "meta_copy", "meta_dtype", "regroup"]
 
@@ -27,7 +29,7 @@ def common_device_and_dtype(tensors: list[Tensor]) -> tuple[torch.device, torch.
     if not all(t.dtype == dtype for t in tensors):  # dtypes first: cheaper than devices
         return None
     device = tensors[0].device
-    return (device, dtype) if all(t.device == device for t in tensors) else None
+    return (device, dtype) if on_device(tensors, device) else None
 
 
 def layout(tensors: list[Tensor]) -> Layout:

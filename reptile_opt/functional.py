@@ -69,8 +69,16 @@ def default_foreach(tensors: Sequence[Tensor]) -> bool:
     """
     if not tensors:
         return False
+    tensors = list(tensors)
     device = tensors[0].device
-    return all(t.device == device for t in tensors) and _has_foreach_support(list(tensors), device)
+    return _has_foreach_support(tensors, device) and on_device(tensors, device)
+
+
+def on_device(tensors: Sequence[Tensor], device: torch.device) -> bool:
+    """True when every tensor is on ``device`` (CPU checked without building device objects)."""
+    if device.type == "cpu":
+        return all(t.is_cpu for t in tensors)
+    return all(t.device == device for t in tensors)
 
 
 def _single_tensor_reptile_update(

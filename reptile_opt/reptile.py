@@ -44,7 +44,7 @@ from ._tensors import (
 from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
 from .distributed import all_reduce_mean, check_process_group
 from .errors import NonFiniteError
-from .functional import all_finite, found_non_finite_
+from .functional import all_finite, default_foreach, found_non_finite_
 from .meta import LerpSGD, apply_meta_step, is_plain_sgd
 
 __all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
@@ -148,7 +148,10 @@ class ReptileOptimizer(WrappedOptimizer):
         meta_groups = [meta_copy(group["params"], master_weights) for group in inner.param_groups]
         meta_param_groups = [{"params": weights} for weights in meta_groups]
         if meta_optimizer is None:
-            meta = LerpSGD(meta_param_groups, lr=meta_lr, foreach=foreach)
+            # foreach=None is decided once, on the meta weights as built, so the lerp does not
+            # scan the tensors at every meta step (model.to() moves them all alike).
+            lerp_foreach = default_foreach([m for g in meta_groups for m in g]) if foreach is None else foreach
+            meta = LerpSGD(meta_param_groups, lr=meta_lr, foreach=lerp_foreach)
         else:
             meta = check_built_meta_optimizer(meta_optimizer(meta_param_groups), meta_param_groups)
 
