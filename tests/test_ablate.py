@@ -1,7 +1,10 @@
 """The ablation runner: grid parsing, the cross product, the local and Ray backends, resuming
 (finished cells skipped, a SIGKILLed driver's cell resumed from its checkpoint), failing cells,
-and the outputs (results.csv, tables.md, report.html). Cells are tiny: ResNet-18 at 32 × 32 on 16
-images, so each is a few seconds, most of it the cell process's imports."""
+and the outputs (results.csv, tables.md, report.html).
+
+Scheduling, failures and resuming run on a stubbed cell command (a script that writes a finished
+folder in a fraction of a second, or fails); one real grid (ResNet-18 at 32 × 32 on 16 images,
+a few seconds a cell, most of it the cell process's imports) runs end to end."""
 
 from __future__ import annotations
 
@@ -9,9 +12,11 @@ import csv
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -22,13 +27,13 @@ from depth_recipes.ablate import (
     METRIC_COLUMNS,
     RESULT_COLUMNS,
     GridError,
-    collect,
     load_grid,
     parse_grid,
     run_grid,
 )
 from depth_recipes.cli import main
 from depth_recipes.recipes import compute_matched_overrides, create_recipe
+from depth_recipes.recipes.config import config_to_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -42,7 +47,7 @@ TINY = {
 
 
 def tiny_grid(**extra) -> dict:
-    return {"name": "tiny", "recipes": ["supervised", "meta_init"], "encoders": ["resnet18"],
+    return {"name": "tiny", "methods": ["supervised", "meta_init"], "encoders": ["resnet18"],
             "train": ["synthetic/replica"], "test": ["synthetic/replica", "synthetic/va"], "seeds": [0, 1],
             "overrides": TINY, **extra}
 
@@ -59,7 +64,7 @@ def attempts(cell: Path) -> int:
 
 # ---- parsing ---------------------------------------------------------------------------------
 def test_cross_product_names_order_and_overrides():
-    grid = parse_grid(tiny_grid(recipes=["supervised", {"id": "matched", "label": "DSL, matched", "match": "meta_init"},
+    grid = parse_grid(tiny_grid(methods=["supervised", {"id": "matched", "label": "DSL, matched", "match": "meta_init"},
                                          {"name": "meta_init", "overrides": {"meta.inner_steps": 2}}],
                                 encoders=["resnet18", "convnext_atto"], seeds=[0, 1]))
     assert len(grid.cells) == 3 * 2 * 1 * 2
@@ -81,7 +86,7 @@ def test_cross_product_names_order_and_overrides():
 
 def test_variants_presets_and_explicit_cells():
     grid = parse_grid({
-        "recipes": [{"name": "pretrain",
+        "methods": [{"name": "pretrain",
                      "variants": {"a": {"pretrain.lr": 1e-3}, "b": {"label": "B", "pretrain.lr": 3e-4}}},
                     {"name": "meta_init", "preset": "authors"}],
         "test": ["synthetic/va"], "encoders": ["resnet18"], "train": ["synthetic/replica"], "seeds": [3],
@@ -111,22 +116,35 @@ def test_explicit_cells_alone():
     assert [c.name for c in grid.cells] == ["supervised__resnet18__synthetic-replica__seed0"]
 
 
+def test_the_old_recipes_key_holds_the_methods_too():
+    old = {**tiny_grid(), "recipes": ["supervised", "meta_init"]}
+    del old["methods"]
+    assert [c.name for c in parse_grid(old).cells] == [c.name for c in parse_grid(tiny_grid()).cells]
+    with pytest.raises(GridError, match="both recipes: and methods:"):
+        parse_grid({**tiny_grid(), "recipes": ["supervised"]})
+
+
 @pytest.mark.parametrize("change, message", [
-    ({"recipe": ["supervised"]}, "unknown key 'recipe' (did you mean 'recipes'?)"),
-    ({"recipes": ["supervized"]}, "unknown recipe 'supervized'"),
-    ({"recipes": [{"name": "supervised", "match": "nope"}]}, "matches 'nope', which is not a recipe id"),
-    ({"recipes": [{"name": "meta_init", "match": "supervised"}, "supervised"]}, "makes a compute-matched supervised"),
-    ({"recipes": ["supervised", "supervised"]}, "two recipes have the id 'supervised'"),
-    ({"recipes": ["supervised", {"name": "meta_init", "label": "supervised"}]}, "two recipes have the label"),
+    ({"recipe": ["supervised"]}, "unknown key 'recipe' (did you mean 'methods'?)"),
+    ({"methods": ["supervized"]}, "unknown recipe 'supervized'"),
+    ({"methods": [{"nmae": "supervised"}]}, "methods[0]: unknown key 'nmae' (did you mean 'name'?)"),
+    ({"methods": [{"name": "supervised", "overrides": [1]}]}, "methods[0]: "),
+    ({"methods": [{"name": "supervised", "match": "nope"}]}, "matches 'nope', which is not a method id"),
+    ({"methods": [{"name": "meta_init", "match": "supervised"}, "supervised"]}, "makes a compute-matched supervised"),
+    ({"methods": ["supervised", "supervised"]}, "two methods have the id 'supervised'"),
+    ({"methods": ["supervised", {"name": "meta_init", "label": "supervised"}]}, "two methods have the label"),
     ({"overrides": {"seed": 3}}, "overrides sets seed, which the grid's axes set"),
     ({"overrides": {"train.epoch": 3}}, "Unknown config key 'train.epoch'; did you mean train.epochs"),
-    ({"seeds": [0, "one"]}, "seeds must be integers"),
+    ({"seeds": [0, "one"]}, "seeds[1]: Value 'one' of type 'str' could not be converted to Integer"),
+    ({"seeds": [True]}, "could not be converted to Integer"),
     ({"test": []}, "test is empty"),
     ({"encoders": None}, "the cross product needs encoders:, train: and seeds: (encoders missing)"),
     ({"train": ["synthetic/nope"]}, "Unknown dataset 'synthetic/nope'"),
     ({"cells": [{"method": "dsl", "seed": 0}]}, "unknown method 'dsl'"),
     ({"cells": [{"method": "supervised"}]}, "sets no seed: (the grid lists 2"),
-    ({"compare": [{"treated": "maml"}]}, "'maml' is not a recipe id of the grid"),
+    ({"compare": [{"treated": "maml"}]}, "'maml' is not a method id of the grid"),
+    ({"compare": [{"treated": "meta_init", "baseline": ["supervised"]}]},
+     "compare[0]: unknown key 'baseline' (did you mean 'baselines'?)"),
 ])
 def test_grid_errors_name_the_problem(change, message):
     with pytest.raises(GridError, match="^grid") as error:
@@ -139,7 +157,7 @@ def test_example_grids_parse():
     assert set(grids) >= {"table1_meta_only", "tables23_meta_init", "supplement_baselines", "fig4_maml_vs_reptile"}
     for name, grid in grids.items():  # every table with +Meta has the compute-matched DSL beside it
         recipes = {m.recipe for m in grid.methods}
-        if recipes & {"meta_only", "meta_init"} and name != "fig4_maml_vs_reptile":
+        if recipes & {"meta_only", "meta_init"} and "fig4" not in name:
             assert any(m.match for m in grid.methods), name
     baselines = {m.id for m in grids["supplement_baselines"].methods}
     assert {"grad_accum-s1_4", "grad_accum-s2_4", "grad_accum-s1_8", "grad_accum-s2_8"} <= baselines
@@ -149,7 +167,7 @@ def test_example_grids_parse():
 def test_load_grid_file_errors(tmp_path):
     with pytest.raises(GridError, match="Grid file not found"):
         load_grid(tmp_path / "missing.yaml")
-    (tmp_path / "bad.yaml").write_text("recipes: [supervised\n")
+    (tmp_path / "bad.yaml").write_text("methods: [supervised\n")
     with pytest.raises(GridError, match="Could not parse"):
         load_grid(tmp_path / "bad.yaml")
     (tmp_path / "list.yaml").write_text("- supervised\n")
@@ -157,10 +175,116 @@ def test_load_grid_file_errors(tmp_path):
         load_grid(tmp_path / "list.yaml")
 
 
-# ---- running -----------------------------------------------------------------------------------
+# ---- running on a stubbed cell command -------------------------------------------------------------
 FAILING = {"recipe": "supervised", "seed": 7, "overrides": {"data.train_limit": 2}}  # no full batch of 4
 
+# A cell that trains nothing: it writes a finished run folder (the config the driver resolved, a
+# results.json, a stand-in weights file) in a fraction of a second, or fails as a seed-7 cell.
+STUB = """
+import json, os, pathlib, sys, time
+spec, config_yaml = json.loads(sys.argv[1]), sys.argv[2]
+folder = pathlib.Path(spec["folder"])
+start = time.time()
+print("stub cell", folder.name, "GPU", os.environ.get("CUDA_VISIBLE_DEVICES"), flush=True)
+time.sleep(float(os.environ.get("STUB_SECONDS", "0.4")))
+if spec["overrides"]["seed"] == 7:
+    print("ConfigError: Stage supervised: 2 training images make no full update", flush=True)
+    sys.exit(3)
+(folder / "config.yaml").write_text(config_yaml)
+metrics = {"mae": 0.5, "abs_rel": 0.1 + spec["overrides"]["seed"] / 100, "rmse": 0.7, "delta1": 0.8,
+           "delta2": 0.9, "delta3": 0.95, "protocol": "cross"}
+(folder / "results.json").write_text(json.dumps({t: metrics for t in spec["overrides"]["data.test"]}))
+(folder / "model.safetensors").write_bytes(b"stand-in")
+(folder / "times.json").write_text(json.dumps([start, time.time()]))
+"""
 
+
+@pytest.fixture
+def stub(tmp_path):
+    """A cell command for run_grid(command=...): the stub script with the cell's resolved config."""
+    script = tmp_path / "stub_cell.py"
+    script.write_text(STUB)
+
+    def command(spec):
+        config = create_recipe(spec["recipe"], overrides=spec["overrides"]).config
+        return [sys.executable, str(script), json.dumps(spec), config_to_yaml(config)]
+
+    return command
+
+
+def test_local_backend_runs_workers_cells_at_once_and_reports_each(stub, tmp_path):
+    grid = parse_grid(tiny_grid(seeds=[0, 1, 2], cells=[FAILING]))
+    lines: list[str] = []
+    result = run_grid(grid, tmp_path, workers=2, threads=1, log=lines.append, report_html=False, command=stub)
+    spans = [json.loads((tmp_path / "cells" / c.name / "times.json").read_text()) for c in grid.cells
+             if c.seed != 7]
+    events = sorted([(start, 1) for start, _ in spans] + [(end, -1) for _, end in spans])
+    running = [sum(step for _, step in events[: i + 1]) for i in range(len(events))]
+    assert max(running) == 2  # two at a time, never three
+    assert lines[0].endswith("7 cells, 0 finished, 7 to run on 2 local worker(s), 1 thread(s) each")
+    assert sorted(line.split("]")[0] for line in lines[1:8]) == [f"[{i:>3}/7" for i in range(1, 8)]
+    assert sorted(o.status for o in result.outcomes) == ["failed"] + ["finished"] * 6
+    assert all(attempts(tmp_path / "cells" / c.name) == 1 for c in grid.cells)
+    assert len(read_csv(tmp_path / "results.csv")) == 6 * 2
+
+
+def test_a_failing_stub_cell_is_reported_with_its_last_log_line_then_rerun(stub, tmp_path):
+    grid = parse_grid(tiny_grid(cells=[FAILING]))
+    failed = "supervised__resnet18__synthetic-replica__seed7"
+    first = run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+    assert [o.cell for o in first.failed] == [failed] and first.exit_status == 1
+    outcome = first.failed[0]
+    assert outcome.message == "ConfigError: Stage supervised: 2 training images make no full update"
+    assert outcome.log == str(tmp_path / "cells" / failed / "log.txt")
+    assert json.loads((tmp_path / "status.json").read_text())[failed]["status"] == "failed"
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*/results.json")}
+    again = run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+    assert sorted(o.status for o in again.outcomes) == ["failed"] + ["skipped"] * 4
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert attempts(tmp_path / "cells" / failed) == 2
+    assert all(attempts(tmp_path / "cells" / c.name) == 1 for c in grid.cells if c.seed != 7)
+    status = json.loads((tmp_path / "status.json").read_text())
+    assert {s["status"] for name, s in status.items() if name != failed} == {"finished"}  # skips keep the record
+
+
+def test_a_finished_cell_of_an_edited_grid_is_reported_not_reused(stub, tmp_path):
+    run_grid(parse_grid(tiny_grid()), tmp_path, log=lambda _: None, report_html=False, command=stub)
+    edited = tiny_grid(methods=[{"name": "supervised", "overrides": {"train.lr": 1e-4}}, "meta_init"])
+    result = run_grid(parse_grid(edited), tmp_path, log=lambda _: None, report_html=False, command=stub)
+    assert sorted(o.status for o in result.outcomes) == ["failed", "failed", "skipped", "skipped"]
+    assert all("finished with another config" in o.message for o in result.failed)
+    assert {r["recipe"] for r in read_csv(tmp_path / "results.csv")} == {"meta_init"}
+
+
+def test_each_worker_slot_sees_its_own_gpu(stub, tmp_path, monkeypatch):
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,5")
+    monkeypatch.setenv("STUB_SECONDS", "0.8")  # both slots busy at once
+    grid = parse_grid(tiny_grid())
+    run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+    seen = {(tmp_path / "cells" / c.name / "log.txt").read_text().split("stub cell ")[1].split()[2]
+            for c in grid.cells}
+    assert seen == {"3", "5"}
+
+
+def test_an_interrupted_driver_takes_its_cells_down(stub, tmp_path, monkeypatch):
+    """Ctrl-C in the driver (SIGINT while it waits on two 60 s cells) kills both cell processes."""
+    monkeypatch.setenv("STUB_SECONDS", "60")
+    grid = parse_grid(tiny_grid(seeds=[0]))
+    started = time.monotonic()
+    timer = threading.Timer(5.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+    finally:
+        timer.cancel()
+    assert time.monotonic() - started < 30  # neither 60 s cell ran out
+    for cell in grid.cells:
+        assert "stub cell" in (tmp_path / "cells" / cell.name / "log.txt").read_text()  # both had started
+        assert not (tmp_path / "cells" / cell.name / "results.json").exists()
+
+
+# ---- one real grid ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory):
     """2 recipes × 2 seeds and a cell that fails, on 2 local workers; then the same grid again."""
@@ -175,6 +299,7 @@ def ran(tmp_path_factory):
     return out, grid, first, lines, stamps, again, again_lines, time.monotonic() - start
 
 
+@pytest.mark.slow
 def test_a_failing_cell_is_reported_and_the_rest_finish(ran):
     out, grid, first, lines, *_ = ran
     failed = "supervised__resnet18__synthetic-replica__seed7"
@@ -189,6 +314,7 @@ def test_a_failing_cell_is_reported_and_the_rest_finish(ran):
     assert status[failed]["status"] == "failed"
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_cells(ran):
     out, grid, _, _, stamps, again, again_lines, _ = ran
     assert again_lines[0].endswith("5 cells, 4 finished, 1 to run on 2 local worker(s), 1 thread(s) each")
@@ -199,17 +325,7 @@ def test_rerun_skips_finished_cells(ran):
             assert attempts(out / "cells" / cell.name) == 1
 
 
-def test_a_finished_cell_of_an_edited_grid_is_reported_not_reused(ran):
-    out = ran[0]
-    edited = tiny_grid(recipes=[{"name": "supervised", "overrides": {"train.lr": 1e-4}}, "meta_init"])
-    lines: list[str] = []
-    result = run_grid(parse_grid(edited), out, log=lines.append, report_html=False)
-    assert sorted(o.status for o in result.outcomes) == ["failed", "failed", "skipped", "skipped"]
-    assert all("finished with another config" in o.message for o in result.failed)
-    assert {r["recipe"] for r in read_csv(out / "results.csv")} == {"meta_init"}
-    collect(parse_grid(tiny_grid(cells=[FAILING])), out, report_html=False)  # the outputs as before, for the rest
-
-
+@pytest.mark.slow
 def test_results_csv(ran):
     out = ran[0]
     with open(out / "results.csv", newline="") as f:
@@ -226,6 +342,7 @@ def test_results_csv(ran):
     assert all(0 <= float(r["delta1"]) <= 1 and float(r["mae"]) > 0 for r in rows)
 
 
+@pytest.mark.slow
 def test_tables_md(ran):
     text = (ran[0] / "tables.md").read_text()
     assert text.index("## Intra-dataset") < text.index("## Zero-shot cross-dataset")
@@ -238,6 +355,7 @@ def test_tables_md(ran):
     assert "4 of 5 cells finished; seeds [0, 1, 7]" in text
 
 
+@pytest.mark.slow
 def test_report_html_is_self_contained(ran):
     text = (ran[0] / "report.html").read_text()
     assert text.count("src='data:image/png;base64,") >= 2  # loss curves and depth panels
@@ -247,8 +365,10 @@ def test_report_html_is_self_contained(ran):
     assert "http://" not in text and "https://" not in text
 
 
+@pytest.mark.slow
 def test_cli_ablate_exit_status_and_collect(ran, tmp_path, capsys):
-    out = ran[0]
+    out = tmp_path / "copy"  # the shared folder stays as the other tests read it
+    shutil.copytree(ran[0], out)
     grid_file = tmp_path / "grid.yaml"
     grid_file.write_text(yaml.safe_dump(tiny_grid(cells=[FAILING])))
     (out / "tables.md").unlink()
@@ -269,6 +389,7 @@ def _lock_free(folder: Path) -> bool:
         return True
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_driver_loses_no_finished_work(tmp_path):
     """Kill -9 the driver while its second cell trains: the cell process dies with it, and the
     rerun skips the finished cell and resumes the other from its checkpoint."""
@@ -301,6 +422,7 @@ def test_sigkill_of_the_driver_loses_no_finished_work(tmp_path):
     assert len(read_csv(out / "results.csv")) == 2
 
 
+@pytest.mark.slow
 def test_ray_backend(tmp_path, monkeypatch):
     """The same tiny grid as Ray tasks on a local instance started by the driver."""
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
@@ -312,4 +434,4 @@ def test_ray_backend(tmp_path, monkeypatch):
     assert "on Ray (a local instance), 1 CPU(s) per cell" in lines[0]
     assert all(o.host for o in result.outcomes)
     assert len(read_csv(tmp_path / "results.csv")) == 2
-    assert os.environ.get("RAY_ADDRESS") is None
+

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import csv
+import functools
+import json
 from pathlib import Path
 
 from ..files import atomic_write
+from ..recipes import create_recipe
+from ..recipes.config import config_to_yaml, load_config
 from ..training.run_folder import RunFolder
 from .schema import Cell, Grid
 
@@ -23,8 +27,25 @@ def cell_folder(grid_out: Path, cell: Cell) -> RunFolder:
 
 
 def holds_cell(cell: Cell, out: Path) -> bool:
-    """Whether the cell's folder was trained with the cell's config (not an edited grid's)."""
-    return cell_folder(out, cell).holds(cell.recipe().config)
+    """Whether the cell's folder was trained with the cell's config (not an edited grid's).
+
+    The same test as ``RunFolder.holds``, its two configs cached: the driver asks it of every
+    cell after every cell, and resolving a config takes OmegaConf a good part of a second."""
+    saved = cell_folder(out, cell).config
+    if not saved.is_file():
+        return True
+    return _saved_yaml(str(saved), saved.stat().st_mtime_ns) == _resolved_yaml(
+        cell.method.recipe, json.dumps(dict(cell.overrides), sort_keys=True))
+
+
+@functools.lru_cache(maxsize=4096)
+def _saved_yaml(path: str, mtime_ns: int) -> str:
+    return config_to_yaml(load_config(path))
+
+
+@functools.lru_cache(maxsize=4096)
+def _resolved_yaml(recipe: str, overrides: str) -> str:
+    return config_to_yaml(create_recipe(recipe, overrides=json.loads(overrides)).config)
 
 
 def finished_results(grid: Grid, out: Path) -> list[tuple[Cell, dict[str, dict]]]:
