@@ -1,4 +1,4 @@
-"""Bytes all-reduced per meta-iteration: synced mode (DDP) against local mode (issue 10).
+"""Bytes all-reduced per meta-iteration: synced mode (DDP) against local mode.
 
 Two gloo processes on CPU, the 121-tensor MLP of bench_meta_step.py, L = 4 inner SGD steps.
 Synced mode counts what DDP's buckets carry through a comm hook (the default all-reduce hook

@@ -1,4 +1,4 @@
-"""BatchedReptile engines against a per-task deep-copy loop (issues 3 and 10), one CPU thread.
+"""BatchedReptile engines against a per-task deep-copy loop, one CPU thread.
 
 The sine task's 1-40-40-1 MLP, 10 shots per task, L = 5 inner SGD steps (lr 0.02), β = 0.1.
 Per K the variants run interleaved; medians of ``--repeats`` meta-iterations, after a first step

@@ -1,4 +1,4 @@
-"""Render speed of the synthetic RGB-D presets at 128 × 128 on one core (issue 4; target ≥ 200/s).
+"""Render speed of the synthetic RGB-D presets at 128 × 128 on one core (target ≥ 200/s).
 
 Presets run interleaved, ``--repeats`` rounds of ``--images`` renders each (no cache); we report
 the median rate per preset.

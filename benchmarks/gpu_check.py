@@ -1,4 +1,4 @@
-"""The GPU check (issue 10): the overhead, vmap, MAML and recipe-throughput benchmarks in one table.
+"""The GPU check: the overhead, vmap, MAML and recipe-throughput benchmarks in one table.
 
 On CUDA (when ``torch.cuda.is_available()``) it runs the CUDA rows — the fused and foreach
 inner optimizers, bf16 autocast rows — sized to finish within about 5 minutes on one GPU

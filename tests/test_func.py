@@ -284,7 +284,7 @@ def test_task_helpers():
         split_support_query(x.view(3, 2, 2), support=2)
 
 
-# --- bad input and non-finite values (issue 7) ----------------------------------------------
+# --- bad input and non-finite values ----------------------------------------------------
 
 
 @pytest.mark.parametrize("engine", ["vmap", "serial"])
@@ -381,7 +381,7 @@ def test_maml_adapt_checks_its_support_and_class_index_targets_pass():
     assert torch.isfinite(loss)
 
 
-# --- BatchedReptile(compile=...) (issue 10) --------------------------------------------------
+# --- BatchedReptile(compile=...) ---------------------------------------------------------
 #
 # The aot_eager backend (Dynamo's tracing and AOTAutograd, no code generation) keeps these
 # fast on 2 cores; benchmarks/bench_func.py checks the default inductor backend against the

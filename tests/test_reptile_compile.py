@@ -1,4 +1,4 @@
-"""ReptileOptimizer under torch.compile (issue 10).
+"""ReptileOptimizer under torch.compile.
 
 Compilation is slow on a 2-core CPU, so the models are tiny and all but one test use the
 ``eager`` backend (Dynamo's tracing alone: graph breaks are a tracing matter). The one

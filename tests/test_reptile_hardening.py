@@ -1,4 +1,4 @@
-"""Regression tests for ReptileOptimizer's hardening (issue 7): each fails on the code before it."""
+"""Regression tests for ReptileOptimizer's hardening: each fails on the code before it."""
 
 import copy
 import functools

@@ -1,4 +1,4 @@
-"""ReptileOptimizer in reduced precision (issue 10): bf16 autocast, master weights, GradScaler."""
+"""ReptileOptimizer in reduced precision: bf16 autocast, master weights, GradScaler."""
 
 import functools
 

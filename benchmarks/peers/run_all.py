@@ -1,4 +1,4 @@
-"""Peer benchmarks (issue 11): reptile_opt against the Lookahead wrappers, deep-copy loops, higher and TorchOpt.
+"""Peer benchmarks: reptile_opt against the Lookahead wrappers, deep-copy loops, higher and TorchOpt.
 
 Prints the Markdown of docs/benchmarks.md's "Peers" section. First every implementation's
 trajectory is checked against a hand-written reference of the published algorithm (tiny

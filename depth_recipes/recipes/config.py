@@ -23,7 +23,7 @@ __all__ = ["ModelConfig", "DataConfig", "MetaConfig", "StageConfig", "GradAccumC
 PRESETS = ("paper", "authors", "bench")
 OPTIMIZERS = ("adamw", "adam", "sgd")
 SCHEDULES = ("constant", "cosine")
-# Evaluation caps (../shared/DATASETS.md): Hypersim intra-dataset 20 m, everything else 10 m.
+# Evaluation caps (docs/protocols.md): Hypersim intra-dataset 20 m, everything else 10 m.
 CAPS = {"hypersim": 20.0, "synthetic/hypersim": 20.0}
 
 
@@ -123,7 +123,7 @@ class RecipeConfig:
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
 
-# The authors' public recipe (../shared/DESIGN.md): differences from the paper's text.
+# The authors' public recipe (docs/recipes.md, presets): differences from the paper's text.
 AUTHORS_PRESET = {
     "meta.mode": "fresh", "meta.inner_lr": 1e-3, "meta.meta_lr": 0.1, "meta.discard_bn_stats": True,
     "loss.smoothness_weight": 0.001,
