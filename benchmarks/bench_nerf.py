@@ -2,7 +2,8 @@
 
 Per device (CPU on one thread; CUDA when present), the variants ``none`` (colour loss only) and
 ``gt`` (plus the depth loss) run interleaved, ``--repeats`` rounds of ``--steps`` training steps
-each after a warm-up round; we report the median rate, the test-view render time, and the wall
+each after a warm-up round; we report the median rate (per wall second, and per second of the
+process's CPU time, which a loaded machine inflates less), the test-view render time, and the wall
 time of one variant at the default step count (steps / median rate + rendering + evaluation).
 ``--full`` also trains one whole ``gt`` variant through ``run_nerf`` and reports its wall time.
 
@@ -46,24 +47,28 @@ def bench_device(device: torch.device, settings: NerfSettings, repeats: int, ste
     gt = depth_targets(DepthSource("gt"), scene.train, rays.near.reshape(shape), rays.far.reshape(shape), device)
     targets = {"none": None, "gt": (gt[0].reshape(-1), gt[1].reshape(-1))}
     rates: dict[str, list[float]] = {name: [] for name in targets}
+    cpu_rates: dict[str, list[float]] = {name: [] for name in targets}  # per second of this process's CPU time
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats + 1):
             for name, target in targets.items():
                 folder = Path(tmp) / name
                 _sync(device)
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 field, _ = train_field(settings, scene, rays, target, folder, device, progress=False, stop_after=steps)
                 _sync(device)
                 if r:  # round 0 warms up (allocator, caches)
                     rates[name].append(steps / (time.perf_counter() - start))
-        start = time.perf_counter()
+                    cpu_rates[name].append(steps / (time.process_time() - cpu_start))
+        start, cpu_start = time.perf_counter(), time.process_time()
         colors, distances = render_views(field, settings, scene.test, scene.low, scene.high, device)
         evaluate_field(colors, distances, scene.test)
         _sync(device)
-        render_seconds = time.perf_counter() - start
+        render_seconds, render_cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     median = {name: statistics.median(values) for name, values in rates.items()}
-    return {"rates": rates, "median": median, "render_seconds": render_seconds,
-            "variant_seconds": settings.steps / median["gt"] + render_seconds}
+    cpu_median = {name: statistics.median(values) for name, values in cpu_rates.items()}
+    return {"rates": rates, "median": median, "cpu_median": cpu_median, "render_seconds": render_seconds,
+            "render_cpu_seconds": render_cpu_seconds, "variant_seconds": settings.steps / median["gt"] + render_seconds,
+            "variant_cpu_seconds": settings.steps / cpu_median["gt"] + render_cpu_seconds}
 
 
 def main() -> None:
@@ -87,10 +92,12 @@ def main() -> None:
         device = torch.device(name)
         result = bench_device(device, settings, args.repeats, args.steps)
         for variant, values in result["rates"].items():
-            print(f"{name:4s} {variant:4s} {result['median'][variant]:7.2f} steps/s  (min {min(values):.2f}, max "
-                  f"{max(values):.2f}; {len(values)} rounds of {args.steps})")
-        print(f"{name:4s} render + evaluate {settings.test_views} test views: {result['render_seconds']:.1f} s; "
-              f"one variant at {settings.steps} steps ≈ {result['variant_seconds'] / 60:.1f} min")
+            print(f"{name:4s} {variant:4s} {result['median'][variant]:7.2f} steps/s wall  (min {min(values):.2f}, max "
+                  f"{max(values):.2f}; {len(values)} rounds of {args.steps}); {result['cpu_median'][variant]:.2f} "
+                  "steps per CPU second")
+        print(f"{name:4s} render + evaluate {settings.test_views} test views: {result['render_seconds']:.1f} s wall, "
+              f"{result['render_cpu_seconds']:.1f} s CPU; one variant at {settings.steps} steps ≈ "
+              f"{result['variant_seconds'] / 60:.1f} min wall, {result['variant_cpu_seconds'] / 60:.1f} min CPU")
         if args.full:
             with tempfile.TemporaryDirectory() as tmp:
                 start = time.perf_counter()

@@ -45,7 +45,7 @@ class NerfSettings:
     train_views: int = 16
     test_views: int = 8
     size: tuple[int, int] = (64, 64)
-    steps: int = 2000
+    steps: int = 1500
     depth_weight: float = 0.1
     seed: int = 0
     rays_per_step: int = 512
