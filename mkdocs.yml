@@ -70,6 +70,7 @@ nav:
       - Depth recipes: recipes.md
       - Ablations: ablation.md
       - DepthNet and losses: models.md
+      - ImageNet stand-in: standin.md
       - Datasets: datasets.md
       - Protocols: protocols.md
       - Metrics and geometry: depth.md

@@ -23,6 +23,7 @@ from .protocols import evaluate_all, predict
 from .recipes import create_recipe, list_recipes, recipe_description
 from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
 from .report import metrics_table
+from .standin import add_pretrain_encoder_parser, run_pretrain_encoder
 from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights
 from .training.run_folder import WeightsFileError
 
@@ -88,6 +89,7 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("--index", type=int, default=0, help="the test image (default 0)")
     export.add_argument("--out", required=True, help="the .ply file to write")
     export.add_argument("overrides", nargs="*", metavar="key=value")
+    add_pretrain_encoder_parser(commands)
     return parser
 
 
@@ -155,6 +157,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return run_command(args)
     elif args.command == "export-pointcloud":
         _export_pointcloud(args)
+    elif args.command == "pretrain-encoder":
+        run_pretrain_encoder(args)
     return 0
 
 
