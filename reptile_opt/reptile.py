@@ -482,7 +482,7 @@ class ReptileOptimizer(WrappedOptimizer):
         }
 
     def _load_state(self, state_dict: dict[str, Any]) -> None:
-        if "meta_weights" not in state_dict and "meta_params" in state_dict:  # the key until 0.1
+        if "meta_weights" not in state_dict and "meta_params" in state_dict:  # earlier versions' key
             state_dict = {**state_dict, "meta_weights": state_dict["meta_params"]}
         keys = ("inner", "meta_optimizer", "meta_weights", "inner_step_count", "meta_step_count",
                 "steps_in_iteration")

@@ -106,7 +106,7 @@ def test_state_dict_round_trip_and_a_plain_sgd_state_loads():
 
 
 def as_saved_before_the_rename(state_dict, meta_lr):
-    """A ReptileOptimizer state_dict as 0.1 wrote it: "meta_params", and an SGD meta optimizer."""
+    """A ReptileOptimizer state_dict as earlier versions wrote it: "meta_params", an SGD meta optimizer."""
     old = {k: v for k, v in state_dict.items() if k != "meta_weights"}
     old["meta_params"] = state_dict["meta_weights"]
     weights = [w.clone() for g in state_dict["meta_weights"] for w in g]
