@@ -84,4 +84,4 @@ nav:
       - reptile_opt.func: api/func.md
       - reptile_opt.testing: api/testing.md
       - depth_recipes: api/depth_recipes.md
-      - depth_recipes.recipes: api/recipes.md
+      - depth_recipes.recipes, training, ablate: api/recipes.md
