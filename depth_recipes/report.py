@@ -148,7 +148,7 @@ def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: 
     """The paper's Fig. 4: meta-stage training loss per method, mean over seeds (band: min–max).
 
     ``curves``: {method: [metrics.jsonl rows of each seed]}; one panel per key of ``keys``
-    (``loss_first``: the meta parameters' loss on each new batch, before the inner steps).
+    (``loss_first``: the meta weights' loss on each new batch, before the inner steps).
     """
     import numpy as np
 

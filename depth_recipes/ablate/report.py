@@ -71,7 +71,7 @@ def write_report(grid: Grid, out: Path) -> Path:
             meta_curves = {k: v for k, v in meta_curves.items() if v}
             if meta_curves:
                 sections.append((f"MAML vs Reptile (Fig. 4): {encoder} on {train}",
-                                 "loss_first: the meta parameters' loss on each new batch before the inner steps; "
+                                 "loss_first: the meta weights' loss on each new batch before the inner steps; "
                                  "loss_last: after them (Reptile: the same batch; first-order MAML: its support half)",
                                  meta_curves_figure(meta_curves, ("loss_first", "loss_last"))))
     if grid.panels >= 1:

@@ -1,7 +1,7 @@
 """``meta_only`` and ``meta_init``: Reptile over fine-grained tasks (§3, eq. 1–2, Algorithm 1).
 
 Per meta-iteration a batch of K = 50 RGB-D pairs, each its own task, is explored by L = 4
-plain-SGD steps (α = 1e-3 for ResNets, 5e-4 for ConvNeXts) on the same batch, and the slow
+plain-SGD steps (α = 1e-3 for ResNets, 5e-4 for ConvNeXts) on the same batch, and the meta
 weights move β = 0.5 of the way toward the explored ones: ``ReptileOptimizer`` over
 ``FineGrainedTasks``. ``meta_init`` then runs DSL from θ_prior (Algorithm 1: N = 5 meta
 epochs, then 15 supervised); ``meta_only`` meta-learns for as many epochs as DSL (Table 1).
