@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from torch import nn
 
-from reptile_opt import NonFiniteError, ReptileOptimizer
+from reptile_opt import LerpSGD, NonFiniteError, ReptileOptimizer
 from reptile_opt.func import MAML, BatchedReptile, adam, per_sample_tasks, sgd, split_support_query
 from reptile_opt.testing import strategies as rst
 
@@ -185,6 +185,17 @@ def test_batched_reptile_arguments_are_checked():
         BatchedReptile(model, mse, 1, meta_lr=-1)
     with pytest.raises(TypeError, match="Invalid inner_optimizer"):
         BatchedReptile(model, mse, 1, torch.optim.SGD(model.parameters(), lr=0.1))
+
+
+def test_batched_reptile_checks_its_meta_optimizer_as_reptile_optimizer_does():
+    model = mlp(2)
+    with pytest.raises(TypeError, match=r"optimizer instance \(Adam\).*functools.partial"):
+        BatchedReptile(model, mse, 1, meta_optimizer=torch.optim.Adam(model.parameters()))
+    with pytest.raises(TypeError, match="the factory returned list"):
+        BatchedReptile(model, mse, 1, meta_optimizer=lambda groups: [])
+    with pytest.raises(ValueError, match="over the param groups it is given"):
+        BatchedReptile(model, mse, 1, meta_optimizer=lambda groups: torch.optim.SGD(model[0].parameters(), lr=0.1))
+    assert isinstance(BatchedReptile(model, mse, 1).meta_optimizer, LerpSGD)  # the lerp, as before
 
 
 # --- MAML ----------------------------------------------------------------------------------

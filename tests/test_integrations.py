@@ -136,7 +136,7 @@ def test_lightning_manual_optimization_matches_the_plain_loop(tmp_path):
 @pytest.mark.usefixtures("quiet_lightning")
 def test_lightning_resume_from_a_mid_iteration_checkpoint(tmp_path):
     # "fresh" mode, 4 batches an epoch, L = 3: every epoch ends inside a meta-iteration, so the
-    # epoch-end checkpoint holds the explored weights, the slow weights and the step counter.
+    # epoch-end checkpoint holds the explored weights, the meta weights and the step counter.
     checkpoint = pl.callbacks.ModelCheckpoint(dirpath=tmp_path / "ckpt", save_top_k=-1, every_n_epochs=1)
     interrupted = AutomaticModule(mode="fresh")
     trainer(tmp_path, max_epochs=1, callbacks=[checkpoint]).fit(interrupted)

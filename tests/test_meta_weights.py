@@ -1,4 +1,4 @@
-"""The meta (slow) weights mid-iteration: swap_meta_weights, and EMA/SWA through the meta-step hooks."""
+"""The meta weights mid-iteration: swap_meta_weights, and EMA/SWA through the meta-step hooks."""
 
 import functools
 
@@ -161,7 +161,7 @@ def test_nested_blocks_and_added_param_groups():
 
 
 class MetaWeights(torch.nn.Module):
-    """The slow weights as a module, so AveragedModel can average them."""
+    """The meta weights as a module, so AveragedModel can average them."""
 
     def __init__(self, opt):
         super().__init__()

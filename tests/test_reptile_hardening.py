@@ -122,7 +122,7 @@ def test_consecutive_skips_survive_a_checkpoint(tmp_path):
 def test_check_finite_false_is_the_bare_lerp():
     model = small_model()
     opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 1, 0.5, check_finite=False)
-    poisoned_step(model, opt)  # no check, no error: the NaN reaches the slow weights
+    poisoned_step(model, opt)  # no check, no error: the NaN reaches the meta weights
     assert opt.meta_step_count == 1
     assert all(torch.isnan(s).all() for s in opt.meta_parameters())
 
@@ -465,7 +465,7 @@ def test_foreach_none_chooses_per_device_like_torch_optim(monkeypatch, foreach, 
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_model_cuda_after_building_moves_the_slow_weights_and_meta_state():
+def test_model_cuda_after_building_moves_the_meta_weights_and_meta_state():
     model = small_model()
     adam = functools.partial(torch.optim.Adam, lr=0.01)
     opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 2, meta_optimizer=adam)

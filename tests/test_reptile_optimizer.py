@@ -181,7 +181,7 @@ def test_dtypes(dtype):
         assert torch.equal(p.detach(), torch.lerp(s, e, 0.5))
 
 
-def test_add_param_group_gets_slow_weights_and_a_meta_group():
+def test_add_param_group_gets_meta_weights_and_a_meta_group():
     model = small_model()
     opt = ReptileOptimizer(torch.optim.SGD(model[0].parameters(), lr=0.1), 2, 0.5)
     opt.add_param_group({"params": model[2].parameters(), "lr": 0.01})

@@ -57,21 +57,21 @@ def nudging_run(master_weights, meta_steps=10):
 
 
 def test_without_master_weights_small_meta_steps_vanish_in_bf16():
-    weight, slow = nudging_run(master_weights=False)
-    assert slow.dtype == torch.bfloat16
-    assert torch.equal(slow, torch.ones(4, dtype=torch.bfloat16))  # 1 + 0.1·2⁻⁷ rounds back to 1
+    weight, meta = nudging_run(master_weights=False)
+    assert meta.dtype == torch.bfloat16
+    assert torch.equal(meta, torch.ones(4, dtype=torch.bfloat16))  # 1 + 0.1·2⁻⁷ rounds back to 1
 
 
-def test_master_weights_keep_fp32_slow_weights_that_accumulate():
-    weight, slow = nudging_run(master_weights=True)
-    assert slow.dtype == torch.float32 and weight.dtype == torch.bfloat16
-    assert torch.equal(weight, slow.to(torch.bfloat16))  # the model is the slow weights, rounded
-    # Each meta step moves the fp32 slow weight by 0.1 × (bf16(slow) + 2⁻⁷ − slow).
+def test_master_weights_keep_fp32_meta_weights_that_accumulate():
+    weight, meta = nudging_run(master_weights=True)
+    assert meta.dtype == torch.float32 and weight.dtype == torch.bfloat16
+    assert torch.equal(weight, meta.to(torch.bfloat16))  # the model is the meta weights, rounded
+    # Each meta step moves the fp32 meta weight by 0.1 × (bf16(meta) + 2⁻⁷ − meta).
     expected = torch.tensor(1.0)
     for _ in range(10):
         expected = expected + 0.1 * (expected.to(torch.bfloat16).float() + 2.0 ** -7 - expected)
-    torch.testing.assert_close(slow, expected.expand(4), rtol=0, atol=1e-6)
-    assert slow[0] > 1.005
+    torch.testing.assert_close(meta, expected.expand(4), rtol=0, atol=1e-6)
+    assert meta[0] > 1.005
 
 
 def test_master_weights_give_the_meta_optimizer_fp32_pseudo_gradients_and_state(tmp_path):
