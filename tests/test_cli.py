@@ -71,16 +71,19 @@ def test_bad_input_exits_2_with_one_line(argv, message, capsys):
     assert line.startswith(f"depth-recipes {argv[0]}: error: ") and message in line
 
 
+@pytest.mark.slow
 def test_run_folder_of_another_recipe(run_dir, capsys):
     assert main(["run", "supervised", "--out", str(run_dir), *TINY_ARGS]) == 2
     assert "holds a run of recipe 'meta_init'" in error_line(capsys)
 
 
+@pytest.mark.slow
 def test_rerun_of_finished_folder_says_where_results_are(run_dir, capsys):
     assert main(["run", "meta_init", "--out", str(run_dir), *TINY_ARGS]) == 0
     assert "is finished: nothing to train; results in" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_eval_run_folder_and_weights_file(run_dir, capsys):
     assert main(["eval", str(run_dir), "--data", "synthetic/va", "--json"]) == 0
     from_folder = json.loads(capsys.readouterr().out)
@@ -93,6 +96,7 @@ def test_eval_run_folder_and_weights_file(run_dir, capsys):
     assert "| MAE | AbsRel | RMSE |" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_eval_errors(run_dir, tmp_path, capsys):
     assert main(["eval", str(tmp_path / "nothing"), "--data", "synthetic/va"]) == 2
     assert "No run folder or weights file" in error_line(capsys)
@@ -104,6 +108,7 @@ def test_eval_errors(run_dir, tmp_path, capsys):
     assert f"Could not load weights from {bad}" in error_line(capsys)
 
 
+@pytest.mark.slow
 def test_export_pointcloud(run_dir, tmp_path, capsys):
     out = tmp_path / "cloud.ply"
     assert main(["export-pointcloud", str(run_dir), "--data", "synthetic/va", "--index", "2", "--out", str(out)]) == 0

@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 HEADER = "| benchmark | device | variant | median ms | ratio | target | met? |"
 
 
+@pytest.mark.slow
 def test_gpu_check_quick_on_cpu_prints_one_table_and_skips_cuda_rows():
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}  # CPU even on a GPU machine
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_check.py"), "--quick"],
@@ -52,6 +53,7 @@ def test_gpu_check_rejects_unknown_benchmarks_and_devices(monkeypatch, capsys):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.slow
 def test_gpu_check_quick_on_cuda_has_no_skipped_rows():
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_check.py"), "--quick"],
                           capture_output=True, text=True, timeout=600, cwd=ROOT)

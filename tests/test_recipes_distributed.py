@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -28,6 +29,7 @@ def torchrun(out, *args, wait=True):
     return subprocess.run(command, env=ENV, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_meta_init_under_torchrun_in_both_modes(tmp_path):
     for mode in ("synced", "local"):
         done = torchrun(tmp_path / mode, f"distributed.mode={mode}")
@@ -45,6 +47,7 @@ def test_meta_init_under_torchrun_in_both_modes(tmp_path):
     assert not all(torch.equal(synced[k], local[k]) for k in synced)
 
 
+@pytest.mark.slow
 def test_torchrun_resume_after_sigkill_is_bit_identical(tmp_path):
     args = ["meta.epochs=3", "checkpoint_every=2"]
     assert torchrun(tmp_path / "reference", *args).returncode == 0
