@@ -118,6 +118,21 @@ def test_an_opaque_plane_renders_its_distance_and_colour():
     assert float((out["distance"] - z0).abs().max()) > 0.2  # the corners' planar depth is far off
 
 
+def test_the_depth_target_of_a_planar_depth_map_is_what_the_nerf_renders():
+    """A camera facing a wall at planar depth z0: the gt target d* equals the distance an opaque
+    field renders along every ray, and the planar depth does not (off the optical axis)."""
+    k = torch.tensor([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]])
+    view = {"image": torch.zeros(3, 16, 16), "depth": torch.full((1, 16, 16), 2.0), "intrinsics": k,
+            "pose": torch.eye(4), "valid": torch.ones(1, 16, 16, dtype=torch.bool)}
+    origins, directions = camera_rays(k, torch.eye(4), 16, 16)
+    near, far = torch.full((1, 256), 0.05), torch.full((1, 256), 6.0)
+    target, mask = depth_targets(DepthSource("gt"), [view], near, far, torch.device("cpu"))
+    rendered = render_rays(Plane(2.0), origins, directions, near[0], far[0], samples=512, jitter=False)["distance"]
+    assert bool(mask.all())
+    assert float((rendered - target[0]).abs().mean()) < 0.01  # the L1 depth loss of the true scene: ~0
+    assert float((rendered - 2.0).abs().mean()) > 0.1  # against planar depth it would not be
+
+
 def test_an_empty_ray_renders_the_background_at_the_far_bound():
     empty = lambda points, directions: (torch.zeros(len(points)), torch.zeros_like(points))  # noqa: E731
     out = render_rays(empty, torch.zeros(2, 3), torch.tensor([[0, 0, 1.0], [1.0, 0, 0]]), torch.full((2,), 0.1),
