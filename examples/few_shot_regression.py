@@ -2,7 +2,7 @@
 
 Both train the same 1-40-40-1 MLP with the same number of gradient steps on the same task
 stream; each is then fine-tuned on 10 shots of unseen tasks and scored on 100 query points.
-About a minute on one CPU thread (`make demo` is the depth job, not this):
+About 1.5 minutes on one thread of this project's (shared) CPU; `make demo` is the depth job, not this:
 
     .venv/bin/python examples/few_shot_regression.py [--iterations 3000] [--inner-steps 8] [--seed 0]
 """
