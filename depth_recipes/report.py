@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .files import atomic_write_text
@@ -93,7 +94,7 @@ def comparison_table(rows: Mapping[str, Sequence[Mapping[str, float]]], treated:
 
 
 def _figure(rows: int, columns: int, figsize: tuple[float, float]):
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # matplotlib (the plot extra too) loads when a figure is drawn
 
     figure = Figure(figsize=figsize)
     return figure, figure.subplots(rows, columns, squeeze=False)
@@ -150,8 +151,6 @@ def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: 
     ``curves``: {method: [metrics.jsonl rows of each seed]}; one panel per key of ``keys``
     (``loss_first``: the meta weights' loss on each new batch, before the inner steps).
     """
-    import numpy as np
-
     figure, axes = _figure(1, len(keys), (5.5 * len(keys), 3.4))
     for ax, key in zip(axes[0], keys, strict=True):
         for label, runs in curves.items():

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from ..files import atomic_write, atomic_write_text
@@ -93,8 +94,6 @@ class RunFolder:
         atomic_write(self.checkpoint, lambda p: torch.save(state, p))
 
     def write_weights(self, model: nn.Module) -> None:
-        from safetensors.torch import save_file
-
         weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         atomic_write(self.weights, lambda p: save_file(weights, str(p)))
 
@@ -112,8 +111,6 @@ def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
         raise FileNotFoundError(f"Weights file not found: {path}")
     try:
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
             state = load_file(str(path))
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from ..recipes.config import ConfigError
 
@@ -36,8 +37,6 @@ def resolve_device(name: str) -> torch.device:
 
 def init_distributed(device: str) -> tuple[int, int]:
     """(rank, world size): joins the process group torchrun describes (WORLD_SIZE > 1) if needed."""
-    import torch.distributed as dist
-
     if not dist.is_initialized():
         if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
             return 0, 1

@@ -16,7 +16,9 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import Dataset
+from tqdm.auto import tqdm
 
 from ..losses import DepthLoss
 from ..models import DepthNet
@@ -145,8 +147,6 @@ class Trainer:
 
     def _run_stage(self, index: int, model: nn.Module, dataset: Dataset, position: dict,
                    checkpoint: dict[str, Any] | None) -> None:
-        from tqdm.auto import tqdm
-
         stage = self.stages[index]
         batches = len(dataset) // self.world_size // stage.batch_size
         updates_per_epoch = batches // stage.batches_per_update
@@ -193,7 +193,5 @@ class Trainer:
         """DDP (gradients all-reduced at every step) where the stage is synced; else the model."""
         if not runner.synced:
             return model
-        from torch.nn.parallel import DistributedDataParallel
-
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         return DistributedDataParallel(model, device_ids=device_ids)
