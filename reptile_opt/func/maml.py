@@ -181,6 +181,7 @@ class MAML:
                 loss = per_task(params, support[0][s], support[1][s], query[0][s], query[1][s]).sum()
             (loss / tasks).backward()
             total = loss.detach() if total is None else total + loss.detach()
+            del loss  # its spent graph's nodes would otherwise live through the next chunk
         return total / tasks
 
 
