@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any, ClassVar
 
@@ -31,8 +32,12 @@ __all__ = ["StageRunner", "SupervisedStage", "ReptileStage", "FirstOrderMAMLStag
 LossFn = Callable[[nn.Module, dict], Tensor]  # (model, batch on the CPU) -> the mean loss
 
 
-class StageRunner:
-    """Trains one :class:`Stage`: ``updates(model, batches)`` yields a row per update."""
+class StageRunner(ABC):
+    """Trains one :class:`Stage`: ``updates(model, batches)`` yields a row per update.
+
+    A subclass builds its optimizer (``_optimizer``, and ``scheduler``/``augment_rng`` if it has
+    them) and runs its update loop (``updates``); checkpointing, DDP and the LR schedule's steps
+    are common to all."""
 
     kind: ClassVar[str]
 
@@ -53,11 +58,13 @@ class StageRunner:
     def steps_per_update(self) -> int:
         return self.stage.steps_per_update
 
+    @abstractmethod
     def _optimizer(self, params: list[Tensor], updates: int) -> torch.optim.Optimizer:
-        raise NotImplementedError
+        """The stage's optimizer over the trainable ``params``, for ``updates`` updates in all."""
 
+    @abstractmethod
     def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
-        raise NotImplementedError
+        """Train ``model`` on ``batches`` (whole updates), yielding each update's logged values."""
 
     def end_update(self) -> None:
         """After each update (its row logged with the lr it used): the LR schedule's step."""
