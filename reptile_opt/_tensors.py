@@ -62,7 +62,7 @@ def copy_(dst: list[Tensor], src: list[Tensor], foreach: bool) -> None:
     if foreach:
         torch._foreach_copy_(dst, src)
     else:
-        for d, s in zip(dst, src):
+        for d, s in zip(dst, src, strict=True):
             d.copy_(s)
 
 

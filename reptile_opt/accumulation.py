@@ -116,8 +116,9 @@ class GradientAccumulation(WrappedOptimizer):
             )
         self.inner.load_state_dict(state_dict["inner"])
         self.micro_step_count = int(state_dict["micro_step_count"])
-        for p, g in zip(params, grads):
-            p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
+        if grads:  # saved only in the middle of a window
+            for p, g in zip(params, grads, strict=True):
+                p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
 
     def __repr__(self) -> str:
         return (

@@ -64,6 +64,6 @@ def all_reduce_mean(
         views = _unflatten_dense_tensors(flat, members)
         if with_flag:
             flag_mean = views[-1]
-        for i, view in zip(index, views):
+        for i, view in zip(index, views[:len(index)], strict=True):  # the flag rides last
             means[i] = view
     return means, flag_mean  # type: ignore[return-value]

@@ -45,7 +45,7 @@ def reptile_update(
             f"meta_params and explored_params differ in length: "
             f"{len(meta_params)} != {len(explored_params)}"
         )
-    for m, e in zip(meta_params, explored_params):
+    for m, e in zip(meta_params, explored_params, strict=True):
         if m.shape != e.shape:
             raise ValueError(f"Shape mismatch in reptile_update: {tuple(m.shape)} vs {tuple(e.shape)}")
     if not meta_params:
@@ -85,7 +85,7 @@ def _single_tensor_reptile_update(
     meta_params: Sequence[Tensor], explored_params: Sequence[Tensor], meta_lr: float
 ) -> None:
     with torch.no_grad():
-        for meta, explored in zip(meta_params, explored_params):
+        for meta, explored in zip(meta_params, explored_params, strict=True):
             meta.lerp_(explored, meta_lr)
 
 

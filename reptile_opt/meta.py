@@ -69,12 +69,12 @@ class LerpSGD(Optimizer):
         """
         if len(targets) != len(self.param_groups):
             raise ValueError(f"LerpSGD.step: {len(targets)} target lists for {len(self.param_groups)} param groups")
-        for group, target in zip(self.param_groups, targets):
+        for group, target in zip(self.param_groups, targets, strict=True):
             params = group["params"]
             if len(target) != len(params):
                 raise ValueError(f"LerpSGD.step: {len(target)} targets for {len(params)} parameters")
             if any(t is None for t in target):
-                params = [p for p, t in zip(params, target) if t is not None]
+                params = [p for p, t in zip(params, target, strict=True) if t is not None]
                 target = [t for t in target if t is not None]
             if not params:
                 continue
@@ -123,10 +123,10 @@ def apply_meta_step(
     """
     if isinstance(meta_optimizer, LerpSGD):
         meta_optimizer.step([_aligned(group["params"], meta, target) for group, meta, target
-                             in zip(meta_optimizer.param_groups, meta_groups, target_groups)])
+                             in zip(meta_optimizer.param_groups, meta_groups, target_groups, strict=True)])
         return
-    for meta, target in zip(meta_groups, target_groups):
-        for m, t in zip(meta, target):
+    for meta, target in zip(meta_groups, target_groups, strict=True):
+        for m, t in zip(meta, target, strict=True):
             m.grad = m - t
     meta_optimizer.step()
     for meta in meta_groups:
@@ -138,5 +138,5 @@ def _aligned(params: list[Tensor], meta: list[Tensor], target: list[Tensor]) -> 
     """``target`` in the order of the group's ``params``, None where ``meta`` leaves one out."""
     if len(meta) == len(params):  # the common case: every parameter steps
         return target
-    by_id = {id(m): t for m, t in zip(meta, target)}
+    by_id = {id(m): t for m, t in zip(meta, target, strict=True)}
     return [by_id.get(id(p)) for p in params]

@@ -278,7 +278,7 @@ class ReptileOptimizer(WrappedOptimizer):
             target_groups = regroup(targets, explored_groups)
         if self.master_weights and explored and not (uniform and explored[0].dtype == meta_flat[0].dtype):
             # θᴸ in the meta weights' fp32, so the pseudo-gradient and the lerp are fp32 too
-            targets = [t if t.dtype == m.dtype else t.to(m.dtype) for t, m in zip(targets, meta_flat)]
+            targets = [t if t.dtype == m.dtype else t.to(m.dtype) for t, m in zip(targets, meta_flat, strict=True)]
             target_groups = regroup(targets, explored_groups)
         if self.check_finite:
             # The targets are the explored weights, overwritten below, or fresh buffers: the
@@ -372,7 +372,7 @@ class ReptileOptimizer(WrappedOptimizer):
             self._meta_groups.append(weights)
             self._meta_layout = None
             self.meta_optimizer.add_param_group({"params": weights})
-        for i, (group, weights) in enumerate(zip(groups, self._meta_groups)):
+        for i, (group, weights) in enumerate(zip(groups, self._meta_groups, strict=True)):
             if len(group["params"]) != len(weights):
                 raise RuntimeError(
                     f"ReptileOptimizer: param group {i} now has {len(group['params'])} parameters "
@@ -398,8 +398,8 @@ class ReptileOptimizer(WrappedOptimizer):
                 self._meta_layout = layout(list(self.meta_parameters()))
             if key == self._meta_layout[0]:
                 return True
-        for i, (group, weights) in enumerate(zip(self.param_groups, self._meta_groups)):
-            for p, m in zip(group["params"], weights):
+        for i, (group, weights) in enumerate(zip(self.param_groups, self._meta_groups, strict=True)):
+            for p, m in zip(group["params"], weights, strict=True):
                 dtype = meta_dtype(p.dtype, self.master_weights)
                 if m.device != p.device or m.dtype != dtype:
                     m.data = m.data.to(device=p.device, dtype=dtype)
@@ -424,16 +424,16 @@ class ReptileOptimizer(WrappedOptimizer):
 
     def _split_frozen(self) -> tuple[list[list[Tensor]], list[list[Tensor]], list[Tensor], list[Tensor]]:
         explored_groups, meta_groups, frozen_explored, frozen_meta = [], [], [], []
-        for group, weights in zip(self.param_groups, self._meta_groups):
+        for group, weights in zip(self.param_groups, self._meta_groups, strict=True):
             params = group["params"]
             if all(p.requires_grad for p in params):  # the common case: no list building
                 explored_groups.append(params)
                 meta_groups.append(weights)
                 continue
             explored_groups.append([p for p in params if p.requires_grad])
-            meta_groups.append([m for p, m in zip(params, weights) if p.requires_grad])
+            meta_groups.append([m for p, m in zip(params, weights, strict=True) if p.requires_grad])
             frozen_explored += [p for p in params if not p.requires_grad]
-            frozen_meta += [m for p, m in zip(params, weights) if not p.requires_grad]
+            frozen_meta += [m for p, m in zip(params, weights, strict=True) if not p.requires_grad]
         return explored_groups, meta_groups, frozen_explored, frozen_meta
 
     def _end_iteration(self) -> None:
@@ -526,8 +526,8 @@ class ReptileOptimizer(WrappedOptimizer):
         self.inner.load_state_dict(state_dict["inner"])
         self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
         with torch.no_grad():
-            for saved_group, weights in zip(saved, self._meta_groups):
-                for src, dst in zip(saved_group, weights):
+            for saved_group, weights in zip(saved, self._meta_groups, strict=True):
+                for src, dst in zip(saved_group, weights, strict=True):
                     dst.copy_(src)
         self.inner_steps = inner_steps  # saved hyperparameters win, as in torch.optim
         self.inner_step_count = counts["inner_step_count"]
@@ -553,8 +553,8 @@ def _check_saved_weights(saved: Any, meta_groups: list[list[Tensor]]) -> None:
             f"Invalid ReptileOptimizer state_dict: meta_weights group sizes {sizes} do not match "
             f"this optimizer's {[len(g) for g in meta_groups]}"
         )
-    for saved_group, weights in zip(saved, meta_groups):
-        for src, dst in zip(saved_group, weights):
+    for saved_group, weights in zip(saved, meta_groups, strict=True):
+        for src, dst in zip(saved_group, weights, strict=True):
             if not isinstance(src, Tensor) or src.shape != dst.shape:
                 shape = tuple(src.shape) if isinstance(src, Tensor) else type(src).__name__
                 raise ValueError(

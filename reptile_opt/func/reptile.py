@@ -206,7 +206,8 @@ class BatchedReptile:
         """Every task's θᴸ, stacked on a leading K dimension, and every task's last inner loss."""
         x, y = check_tasks(batch, "batch")
         check_no_training_batchnorm(self.model, "BatchedReptile")
-        params = {n: p.detach() for n, p in zip(self._names, self._params)}  # frozen ones come from the model
+        # the trained parameters; frozen ones come from the model
+        params = {n: p.detach() for n, p in zip(self._names, self._params, strict=True)}
         buffers = dict(self.model.named_buffers())
         if self.engine == "vmap":
             return self._explore_fn(params, buffers, x, y)
@@ -229,7 +230,7 @@ class BatchedReptile:
         for start in range(0, tasks, chunk):
             explored, loss = self.explore((x[start : start + chunk], y[start : start + chunk]))
             partial = [explored[n].sum(dim=0) for n in self._names]
-            total = partial if not total else [t + p for t, p in zip(total, partial)]
+            total = partial if not total else [t + p for t, p in zip(total, partial, strict=True)]
             losses.append(loss)
         mean_loss = torch.cat(losses).mean().detach()
         if not all_finite([mean_loss, *total]):
