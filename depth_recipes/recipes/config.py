@@ -133,12 +133,14 @@ AUTHORS_PRESET = {
 
 
 # The embedded benchmark's protocol (docs/results.md): random-init encoders on a 2-core CPU, fixed
-# before any reported run by pilots on the synthetic "val" split. 2,048 HM3D-stand-in images at
-# 48 × 48 (256 rooms × 8 views; supersampled), DSL for BENCH_EPOCHS epochs of AdamW 1e-3 with a
-# cosine schedule, a meta stage of one epoch (K = 8, L = 4) at the piloted α, zero-shot tests on
-# VA, NYU and Replica and the intra-dataset HM3D test, 240 images each.
-BENCH_EPOCHS = 3
-BENCH_INNER_LR = 1e-2
+# before any reported run by pilots on the synthetic "val" split (new rooms, never the test sets).
+# 2,048 HM3D-stand-in images at 48 × 48 (256 rooms × 8 views), DSL for 5 epochs (1,280 steps) of
+# AdamW 1e-3 with a cosine schedule (3 epochs left the val NYU gate unmet: 0.90×), a meta stage of
+# one epoch (K = 8, L = 4) at α = 3e-3 (val pilot: α = 3e-2 collapses to a constant prediction;
+# 3e-3 lowers the batch loss by 24 % in the median meta-iteration), zero-shot tests on VA, NYU
+# and Replica and the intra-dataset HM3D test, 240 images each.
+BENCH_EPOCHS = 5
+BENCH_INNER_LR = 3e-3
 BENCH_PRESET = {
     "data.train": "synthetic/hm3d", "data.size": [48, 48], "data.train_limit": 2048,
     "data.test": ["synthetic/hm3d", "synthetic/va", "synthetic/nyu", "synthetic/replica"], "data.test_limit": 240,
