@@ -29,11 +29,11 @@ def test_accumulated_micro_batches_equal_the_large_batch(n, micro, name, windows
         big_opt.zero_grad()
         torch.nn.functional.mse_loss(big(x[w]), y[w]).backward()
         big_opt.step()
-        for xm, ym in zip(x[w].chunk(n), y[w].chunk(n)):
+        for xm, ym in zip(x[w].chunk(n), y[w].chunk(n), strict=True):
             opt.zero_grad()
             torch.nn.functional.mse_loss(small(xm), ym).backward()
             opt.step()
-    for a, b in zip(big.parameters(), small.parameters()):
+    for a, b in zip(big.parameters(), small.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 
@@ -61,7 +61,7 @@ def test_resume_mid_window_keeps_the_accumulated_gradients(tmp_path):
     opt2.load_state_dict(ckpt["opt"])
     assert opt2.param_groups is opt2.inner.param_groups and opt2.state is opt2.inner.state
     run(second, opt2, data[2:])
-    for a, b in zip(straight.parameters(), second.parameters()):
+    for a, b in zip(straight.parameters(), second.parameters(), strict=True):
         assert torch.equal(a, b)
 
 
@@ -101,10 +101,10 @@ def test_the_closure_reaches_the_inner_optimizer_lbfgs_with_one_evaluation_is_ex
     opt = GradientAccumulation(torch.optim.LBFGS(small.parameters(), lr=0.5, max_iter=1), n)
     for w in range(2):
         big_opt.step(closure_for(big, big_opt, x[w], y[w]))
-        for xm, ym in zip(x[w].chunk(n), y[w].chunk(n)):
+        for xm, ym in zip(x[w].chunk(n), y[w].chunk(n), strict=True):
             loss = opt.step(closure_for(small, opt, xm, ym))
             assert torch.isfinite(loss)
-    for a, b in zip(big.parameters(), small.parameters()):
+    for a, b in zip(big.parameters(), small.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 
@@ -113,15 +113,15 @@ def test_a_closure_with_sgd_equals_the_plain_loop_and_lbfgs_may_re_evaluate():
     with_closure, plain = linear(0), linear(0)
     opt = GradientAccumulation(torch.optim.SGD(with_closure.parameters(), lr=0.1), 2)
     plain_opt = GradientAccumulation(torch.optim.SGD(plain.parameters(), lr=0.1), 2)
-    for xm, ym in zip(x.chunk(2), y.chunk(2)):
+    for xm, ym in zip(x.chunk(2), y.chunk(2), strict=True):
         opt.step(closure_for(with_closure, opt, xm, ym))
         closure_for(plain, plain_opt, xm, ym)()
         plain_opt.step()
-    for a, b in zip(with_closure.parameters(), plain.parameters()):
+    for a, b in zip(with_closure.parameters(), plain.parameters(), strict=True):
         assert torch.equal(a, b)
 
     model = linear(0)
     lbfgs = GradientAccumulation(torch.optim.LBFGS(model.parameters(), lr=0.5, max_iter=4), 2)
-    for xm, ym in zip(x.chunk(2), y.chunk(2)):
+    for xm, ym in zip(x.chunk(2), y.chunk(2), strict=True):
         lbfgs.step(closure_for(model, lbfgs, xm, ym))
     assert lbfgs.micro_step_count == 0 and lbfgs.inner.state[next(model.parameters())]["n_iter"] == 4

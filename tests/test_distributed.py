@@ -48,7 +48,7 @@ def worker(rank, init_file, out_dir):
 def test_ranks_stay_in_sync_and_match_one_process(tmp_path):
     mp.spawn(worker, args=(str(tmp_path / "init"), str(tmp_path)), nprocs=WORLD, join=True)
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(WORLD)]
-    for a, b in zip(*ranks):
+    for a, b in zip(*ranks, strict=True):
         assert torch.equal(a, b)
 
     single = model()
@@ -61,7 +61,7 @@ def test_ranks_stay_in_sync_and_match_one_process(tmp_path):
         torch.nn.functional.mse_loss(single(x[index]), y[index]).backward()
         opt.step()
     assert opt.meta_step_count == 3
-    for a, b in zip(ranks[0], single.parameters()):
+    for a, b in zip(ranks[0], single.parameters(), strict=True):
         torch.testing.assert_close(a, b.detach(), rtol=1e-6, atol=1e-7)
 
 
@@ -163,7 +163,8 @@ def all_phases(rank, init_file, out_dir):
             opt.step(closure)
     except reptile_opt.NonFiniteError:
         raised = True
-    out["loss_raise"] = (raised, all(torch.equal(p, s) for p, s in zip(net.parameters(), opt.meta_parameters())))
+    out["loss_raise"] = (raised, all(torch.equal(p, s) for p, s in
+                                     zip(net.parameters(), opt.meta_parameters(), strict=True)))
     torch.save(out, f"{out_dir}/phases{rank}.pt")
     dist.destroy_process_group()
 
@@ -180,7 +181,7 @@ def test_local_mode_ranks_end_identical(phases):
     # one all-reduce per meta-iteration: every weight, and the loss flag
     n_weights = sum(p.numel() for p in model().parameters())
     assert phases[0]["local_all_reduces"] == [n_weights + 1] * LOCAL_ITERATIONS
-    for a, b in zip(phases[0]["local"], phases[1]["local"]):
+    for a, b in zip(phases[0]["local"], phases[1]["local"], strict=True):
         assert torch.equal(a, b)
 
 
@@ -192,32 +193,32 @@ def test_local_mode_is_the_meta_step_on_the_mean_of_the_ranks_explorations(phase
         for batches in per_rank:
             net = model()
             with torch.no_grad():
-                for p, m in zip(net.parameters(), meta):
+                for p, m in zip(net.parameters(), meta, strict=True):
                     p.copy_(m)
             sgd = torch.optim.SGD(net.parameters(), lr=0.1)
             run_steps(net, sgd, batches, it * STEPS, (it + 1) * STEPS)
             explored.append([p.detach() for p in net.parameters()])
-        mean = [sum(ts) / WORLD for ts in zip(*explored)]
+        mean = [sum(ts) / WORLD for ts in zip(*explored, strict=True)]
         reptile_update(meta, mean, 0.5)
-    for a, b in zip(phases[0]["local"], meta):
+    for a, b in zip(phases[0]["local"], meta, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
     # (and training moved the weights: the comparison is not between two initialisations)
-    assert not all(torch.allclose(a, b) for a, b in zip(phases[0]["local"], model().parameters()))
+    assert not all(torch.allclose(a, b) for a, b in zip(phases[0]["local"], model().parameters(), strict=True))
 
 
 @pytest.mark.parametrize("mode", ["local", "synced"])
 def test_state_dict_resumes_bit_exactly_mid_iteration(phases, mode):
     for rank in range(WORLD):
         uninterrupted, resumed = phases[rank][f"{mode}_resume"]
-        assert all(torch.equal(a, b) for a, b in zip(uninterrupted, resumed))
-    for a, b in zip(phases[0][f"{mode}_resume"][0], phases[1][f"{mode}_resume"][0]):
+        assert all(torch.equal(a, b) for a, b in zip(uninterrupted, resumed, strict=True))
+    for a, b in zip(phases[0][f"{mode}_resume"][0], phases[1][f"{mode}_resume"][0], strict=True):
         assert torch.equal(a, b)
 
 
 def test_local_mode_ranks_skip_and_raise_together(phases):
     (w0, skipped0, taken0), (w1, skipped1, taken1) = phases[0]["skip"], phases[1]["skip"]
     assert (skipped0, taken0) == (skipped1, taken1) == (1, LOCAL_ITERATIONS - 1)
-    assert all(torch.equal(a, b) for a, b in zip(w0, w1))
+    assert all(torch.equal(a, b) for a, b in zip(w0, w1, strict=True))
     assert phases[0]["loss_raise"] == phases[1]["loss_raise"] == (True, True)
 
 

@@ -59,10 +59,10 @@ def plain_loop(epochs, mode="same", inner_steps=INNER_STEPS):
 
 
 def assert_same_weights(model, reference, opt=None, ref_opt=None):
-    for a, b in zip(model.state_dict().values(), reference.state_dict().values()):
+    for a, b in zip(model.state_dict().values(), reference.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     if opt is not None:
-        assert all(torch.equal(a, b) for a, b in zip(opt.meta_parameters(), ref_opt.meta_parameters()))
+        assert all(torch.equal(a, b) for a, b in zip(opt.meta_parameters(), ref_opt.meta_parameters(), strict=True))
         assert (opt.inner_step_count, opt.meta_step_count) == (ref_opt.inner_step_count, ref_opt.meta_step_count)
 
 
@@ -254,8 +254,9 @@ def test_ema_and_swa_of_the_meta_weights_through_the_post_hook():
     assert len(history) == opt.meta_step_count == 4 == swa.n_averaged.item() == ema.n_averaged.item()
     expected_ema = history[0]
     for weights in history[1:]:
-        expected_ema = [0.9 * e + 0.1 * w for e, w in zip(expected_ema, weights)]
-    expected_swa = [torch.stack(ws).mean(0) for ws in zip(*history)]
-    assert all(torch.allclose(a, e, rtol=0, atol=1e-6) for a, e in zip(ema.module.parameters(), expected_ema))
-    assert all(torch.allclose(a, e, rtol=0, atol=1e-6) for a, e in zip(swa.module.parameters(), expected_swa))
+        expected_ema = [0.9 * e + 0.1 * w for e, w in zip(expected_ema, weights, strict=True)]
+    expected_swa = [torch.stack(ws).mean(0) for ws in zip(*history, strict=True)]
+    for averaged, expected in ((ema, expected_ema), (swa, expected_swa)):
+        assert all(torch.allclose(a, e, rtol=0, atol=1e-6)
+                   for a, e in zip(averaged.module.parameters(), expected, strict=True))
     assert not torch.equal(swa.module[1].running_mean, model[1].running_mean)

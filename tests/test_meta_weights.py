@@ -28,7 +28,7 @@ def snapshot(model, opt):
 
 
 def identical(a, b):
-    return len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b))
+    return len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
 
 
 def train(model, opt, data, inner_steps, evaluate_at=(), evaluate=None):
@@ -187,8 +187,8 @@ def test_ema_of_the_meta_weights_updates_exactly_once_per_meta_iteration():
     assert len(history) == opt.meta_step_count == 5 and ema.n_averaged.item() == 5
     expected = history[0]  # AveragedModel copies the first one, then averages
     for weights in history[1:]:
-        expected = [0.9 * e + 0.1 * w for e, w in zip(expected, weights)]
-    assert all(torch.allclose(a, e, rtol=0, atol=1e-6) for a, e in zip(ema.module.weights, expected))
+        expected = [0.9 * e + 0.1 * w for e, w in zip(expected, weights, strict=True)]
+    assert all(torch.allclose(a, e, rtol=0, atol=1e-6) for a, e in zip(ema.module.weights, expected, strict=True))
 
 
 def test_swa_of_the_meta_weights_is_their_mean_and_resumes():
@@ -214,8 +214,8 @@ def test_swa_of_the_meta_weights_is_their_mean_and_resumes():
     train(resumed_model, resumed, data[3:], 2)
 
     assert swa.n_averaged.item() == resumed_swa.n_averaged.item() == 6 == len(seen)
-    mean = [torch.stack(ws).mean(0) for ws in zip(*seen)]
-    assert all(torch.allclose(a, m, rtol=0, atol=1e-6) for a, m in zip(swa.module.weights, mean))
+    mean = [torch.stack(ws).mean(0) for ws in zip(*seen, strict=True)]
+    assert all(torch.allclose(a, m, rtol=0, atol=1e-6) for a, m in zip(swa.module.weights, mean, strict=True))
     assert identical(list(swa.parameters()), list(resumed_swa.parameters()))
 
 

@@ -43,7 +43,7 @@ def test_a_compiled_model_in_the_loop_equals_eager():  # inductor: the slow one
     train(eager, opts[0], 6)
     train(compiled, opts[1], 6)
     assert opts[1].meta_step_count == 3
-    for a, b in zip(eager.parameters(), source.parameters()):
+    for a, b in zip(eager.parameters(), source.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -81,7 +81,7 @@ def test_the_meta_step_breaks_only_for_bookkeeping_and_the_host_decision(check_f
     assert set(breaks) <= {BOOKKEEPING, HOST_DECISION}
     assert check_finite or HOST_DECISION not in breaks
     assert (opts[1].meta_step_count, opts[1]._steps_in_iteration) == (1, 0)  # not lost (#171590)
-    assert all(torch.equal(a, b) for a, b in zip(eager.parameters(), source.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(eager.parameters(), source.parameters(), strict=True))
 
 
 def test_a_compiled_step_keeps_the_results_and_the_non_finite_guarantee():
@@ -91,7 +91,7 @@ def test_a_compiled_step_keeps_the_results_and_the_non_finite_guarantee():
     train(eager, opts[0], 4)
     train(source, opts[1], 4, step=compiled_step)
     assert opts[1].meta_step_count == 2
-    assert all(torch.equal(a, b) for a, b in zip(eager.parameters(), source.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(eager.parameters(), source.parameters(), strict=True))
 
     meta = [s.clone() for s in opts[1].meta_parameters()]
     x, y = batch(9)
@@ -107,4 +107,4 @@ def test_a_compiled_step_keeps_the_results_and_the_non_finite_guarantee():
     with pytest.raises(NonFiniteError, match="non-finite weights"):
         compiled_step()  # its second, and the meta step
     assert all(torch.equal(m, s) and torch.equal(m, p)
-               for m, s, p in zip(meta, opts[1].meta_parameters(), source.parameters()))
+               for m, s, p in zip(meta, opts[1].meta_parameters(), source.parameters(), strict=True))

@@ -37,7 +37,7 @@ def poisoned_step(model, opt, only=None):
 
 
 def same(xs, ys):
-    return all(torch.equal(a, b) for a, b in zip(xs, ys))
+    return all(torch.equal(a, b) for a, b in zip(xs, ys, strict=True))
 
 
 # --- recovery after NonFiniteError -----------------------------------------------------------

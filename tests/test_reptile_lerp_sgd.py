@@ -34,13 +34,13 @@ def train(model, opt, steps, seed=0):
 def test_step_is_the_lerp_and_sgd_on_the_pseudo_gradient(params, lr):
     weights = [p.detach().clone() for p in params]
     targets = [torch.randn_like(w) for w in weights]
-    expected = [torch.lerp(w, t, lr) for w, t in zip(weights, targets)]
+    expected = [torch.lerp(w, t, lr) for w, t in zip(weights, targets, strict=True)]
     sgd_weights = [w.clone().requires_grad_() for w in weights]
-    for w, t in zip(sgd_weights, targets):
+    for w, t in zip(sgd_weights, targets, strict=True):
         w.grad = w.detach() - t
     torch.optim.SGD(sgd_weights, lr=lr).step()
     LerpSGD(weights, lr=lr).step([targets])
-    for w, e, s in zip(weights, expected, sgd_weights):
+    for w, e, s in zip(weights, expected, sgd_weights, strict=True):
         assert torch.equal(w, e)
         tol = 1e-6 if w.dtype == torch.float32 else 1e-14
         torch.testing.assert_close(w, s.detach(), rtol=tol, atol=tol)

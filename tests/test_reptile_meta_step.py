@@ -35,7 +35,7 @@ def test_one_bad_element_is_found_and_no_value_changes(dtype, bad):
     tensors[2][4] = bad
     before[2] = bits(tensors[2])
     assert found_non_finite_(tensors, uniform=True).item() > 0
-    assert all(torch.equal(b, bits(t)) for b, t in zip(before, tensors))
+    assert all(torch.equal(b, bits(t)) for b, t in zip(before, tensors, strict=True))
 
 
 @given(tensors=st.lists(rst.tensors(dtype=st.sampled_from(FLOATS)), min_size=1, max_size=6),
@@ -86,7 +86,8 @@ def mixed_params(dtypes):
 
 
 def quadratic_loss(params, targets):  # |p − t|², so that complex parameters work too
-    return sum(((p - t).abs() ** 2).sum().double() * (i + 1) for i, (p, t) in enumerate(zip(params, targets)))
+    return sum(((p - t).abs() ** 2).sum().double() * (i + 1)
+               for i, (p, t) in enumerate(zip(params, targets, strict=True)))
 
 
 def quadratic_steps(opt, params, targets, steps, poison=None):
@@ -102,7 +103,7 @@ def quadratic_steps(opt, params, targets, steps, poison=None):
 @pytest.mark.parametrize("policy", ["raise", "skip"])
 def test_mixed_dtype_models_keep_the_guarantee(dtypes, policy):
     params = mixed_params(dtypes)
-    targets = [t.to(p.dtype) for p, t in zip(params, targets_for(params, seed=1))]
+    targets = [t.to(p.dtype) for p, t in zip(params, targets_for(params, seed=1), strict=True)]
     opt = ReptileOptimizer(torch.optim.SGD(params, lr=0.05), 2, 0.5, on_nonfinite=policy)
     quadratic_steps(opt, params, targets, 2)
     assert opt.meta_step_count == 1
@@ -114,7 +115,8 @@ def test_mixed_dtype_models_keep_the_guarantee(dtypes, policy):
     else:
         quadratic_steps(opt, params, targets, 1, poison=params[-1])
         assert opt.skipped_meta_steps == 1
-    assert all(torch.equal(m, s) and torch.equal(m, p) for m, s, p in zip(meta, opt.meta_parameters(), params))
+    assert all(torch.equal(m, s) and torch.equal(m, p)
+               for m, s, p in zip(meta, opt.meta_parameters(), params, strict=True))
     quadratic_steps(opt, params, targets, 2)  # and it goes on
     assert opt.meta_step_count == 2 and not torch.equal(meta[0], params[0])
 
@@ -143,7 +145,7 @@ def test_one_kernel_call_per_dtype_when_mixed_and_the_frozen_sit_out(monkeypatch
     calls = count_kernel_calls(monkeypatch)
     params = mixed_params([torch.float32, torch.float64, torch.float32, torch.bfloat16])
     params[3].requires_grad_(False)
-    targets = [t.to(p.dtype) for p, t in zip(params, targets_for(params, seed=1))]
+    targets = [t.to(p.dtype) for p, t in zip(params, targets_for(params, seed=1), strict=True)]
     opt = ReptileOptimizer(torch.optim.SGD(params, lr=0.05), 1, 0.5)
     quadratic_steps(opt, params[:3], targets[:3], 1)
     assert sorted(calls) == [1, 2]

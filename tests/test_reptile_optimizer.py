@@ -54,7 +54,7 @@ def test_invalid_arguments_raise_before_any_state_changes(kwargs, error, message
     before = [p.detach().clone() for p in model.parameters()]
     with pytest.raises(error, match=message):
         ReptileOptimizer(inner, **kwargs)
-    assert all(torch.equal(b, p) for b, p in zip(before, model.parameters()))
+    assert all(torch.equal(b, p) for b, p in zip(before, model.parameters(), strict=True))
     assert not inner.state and len(inner.param_groups) == 1
 
 
@@ -131,7 +131,7 @@ def test_meta_step_counts_and_manual_meta_step():
     assert (opt.inner_step_count, opt.meta_step_count) == (7, 2)
     opt.meta_step()  # a loop that counts for itself ends the iteration early
     assert opt.meta_step_count == 3
-    for p, s in zip(model.parameters(), opt.meta_parameters()):
+    for p, s in zip(model.parameters(), opt.meta_parameters(), strict=True):
         assert torch.equal(p, s) and p is not s
     train(model, opt, 3)
     assert opt.meta_step_count == 4
@@ -176,7 +176,7 @@ def test_dtypes(dtype):
     start = [p.detach().clone() for p in params]
     for _ in range(2):
         inner_step(opt, params, targets)
-    for p, s, e in zip(params, start, explored):
+    for p, s, e in zip(params, start, explored, strict=True):
         assert p.dtype == dtype
         assert torch.equal(p.detach(), torch.lerp(s, e, 0.5))
 
@@ -224,7 +224,7 @@ def test_non_finite_weights_raise_and_restore_the_meta_weights():
         model[0].weight[0, 0] = float("inf")
     with pytest.raises(NonFiniteError, match="non-finite weights"):
         train(model, opt, 1)
-    for m, s, p in zip(meta, opt.meta_parameters(), model.parameters()):
+    for m, s, p in zip(meta, opt.meta_parameters(), model.parameters(), strict=True):
         assert torch.equal(m, s) and torch.equal(m, p)
     train(model, opt, 3)  # training goes on from the restored weights
     assert opt.meta_step_count == 2
@@ -244,7 +244,7 @@ def test_non_finite_loss_from_a_closure_raises_at_the_meta_step():
     opt.step(closure)
     with pytest.raises(NonFiniteError, match="non-finite loss"):
         opt.step(closure)
-    assert all(torch.equal(m, p) for m, p in zip(meta, model.parameters()))
+    assert all(torch.equal(m, p) for m, p in zip(meta, model.parameters(), strict=True))
 
 
 def test_fp16_norm_overflow_is_not_mistaken_for_a_non_finite_weight():
@@ -276,7 +276,7 @@ def test_state_dict_round_trip_in_process(tmp_path, meta):
     assert clone_opt.state is clone_opt.inner.state
     train(model, opt, 5, seed=7)
     train(clone, clone_opt, 5, seed=7)
-    for a, b in zip(model.parameters(), clone.parameters()):
+    for a, b in zip(model.parameters(), clone.parameters(), strict=True):
         assert torch.equal(a, b)
     assert (clone_opt.inner_step_count, clone_opt.meta_step_count) == (9, 3)
 
@@ -326,7 +326,7 @@ def test_resume_in_a_fresh_process_mid_iteration_is_bit_exact(tmp_path):
     resumed = torch.load(tmp_path / "resumed.pt", weights_only=True)
     for key, value in straight["model"].items():
         assert torch.equal(value, resumed["model"][key]), key
-    for a, b in zip(straight["opt"]["meta_weights"][0], resumed["opt"]["meta_weights"][0]):
+    for a, b in zip(straight["opt"]["meta_weights"][0], resumed["opt"]["meta_weights"][0], strict=True):
         assert torch.equal(a, b)
 
 
@@ -350,7 +350,7 @@ def test_closure_based_inner_optimizer_lbfgs():
         plain.step(closure_for(reference, plain))
         assert torch.isfinite(loss)
     assert opt.meta_step_count == 2
-    for a, b in zip(model.parameters(), reference.parameters()):  # β = 1: LBFGS's own trajectory
+    for a, b in zip(model.parameters(), reference.parameters(), strict=True):  # β = 1: LBFGS's own trajectory
         assert torch.equal(a, b)
 
 
@@ -362,5 +362,5 @@ def test_mixed_dtypes_in_one_group():
     opt = ReptileOptimizer(torch.optim.SGD(params, lr=0.1), 2, 0.5)
     for _ in range(2):
         inner_step(opt, params, targets)
-    for p, s, e in zip(params, start, explored):
+    for p, s, e in zip(params, start, explored, strict=True):
         assert torch.equal(p.detach(), torch.lerp(s, e, 0.5))

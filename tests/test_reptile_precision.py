@@ -40,9 +40,9 @@ def test_bf16_autocast_on_cpu_follows_the_fp32_run():
         opts.append(opt)
     assert opts[1].meta_step_count == 4
     assert all(s.dtype == torch.float32 for s in opts[1].meta_parameters())  # params stay fp32
-    for a, b in zip(fp32.parameters(), bf16.parameters()):
+    for a, b in zip(fp32.parameters(), bf16.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=0.05, atol=0.02)  # bf16 matmuls: 8-bit mantissa
-    assert not all(torch.equal(a, b) for a, b in zip(fp32.parameters(), bf16.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(fp32.parameters(), bf16.parameters(), strict=True))
 
 
 def nudging_run(master_weights, meta_steps=10):
@@ -91,8 +91,8 @@ def test_master_weights_give_the_meta_optimizer_fp32_pseudo_gradients_and_state(
     clone.load_state_dict(saved["model"])
     clone_opt.load_state_dict(saved["opt"])
     train(clone, clone_opt, 3)
-    assert all(torch.equal(a, b) for a, b in zip(opt.meta_parameters(), clone_opt.meta_parameters()))
-    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), clone.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(opt.meta_parameters(), clone_opt.meta_parameters(), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), clone.parameters(), strict=True))
 
 
 def test_master_weights_stay_fp32_when_the_model_is_cast_after_building():
@@ -113,7 +113,7 @@ def test_master_weights_leave_fp32_and_fp64_models_as_they_were():
         opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.05), 2, 0.5, master_weights=master)
         train(model, opt, 6)
         runs.append(([p.detach() for p in model.parameters()], list(opt.meta_parameters())))
-    assert all(torch.equal(a, b) for a, b in zip(runs[0][0], runs[1][0]))
+    assert all(torch.equal(a, b) for a, b in zip(runs[0][0], runs[1][0], strict=True))
     assert all(s.dtype == torch.float64 for s in runs[1][1])
 
 
@@ -162,7 +162,7 @@ def test_a_step_gradscaler_skips_is_not_an_inner_step_on_cpu():
     # Scaling by powers of two is exact: the same as a plain run over the batches taken.
     ref_opt = ReptileOptimizer(torch.optim.SGD(reference.parameters(), lr=0.05), 3, 0.5)
     plain_run(reference, ref_opt, taken)
-    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), reference.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), reference.parameters(), strict=True))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -186,4 +186,4 @@ def test_fp16_model_with_master_weights_on_cuda():
         mse(model(x).float(), y.float()).backward()
         opt.step()
     assert all(s.dtype == torch.float32 and s.is_cuda for s in opt.meta_parameters())
-    assert all(torch.equal(p, s.half()) for p, s in zip(model.parameters(), opt.meta_parameters()))
+    assert all(torch.equal(p, s.half()) for p, s in zip(model.parameters(), opt.meta_parameters(), strict=True))
