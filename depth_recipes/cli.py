@@ -29,8 +29,10 @@ from .training.run_folder import WeightsFileError
 
 __all__ = ["main", "EXPECTED_ERRORS"]
 
-# Errors of the user's input, answered in one line; FileNotFoundError: a weights file, a dataset root.
-EXPECTED_ERRORS = (ConfigError, DatasetFileError, WeightsFileError, DemoError, FileNotFoundError)
+# Errors of the user's input or of the machine, answered in one line: OSError (a weights file or
+# dataset root not found, an --out that is a file or read-only, a full disk) and
+# FloatingPointError (a diverged run: NonFiniteError, DivergedError, non-finite predictions).
+EXPECTED_ERRORS = (ConfigError, DatasetFileError, WeightsFileError, DemoError, OSError, FloatingPointError)
 
 EPILOG_OVERRIDES = ("overrides are dotted key=value pairs, values parsed as YAML, e.g. "
                     "model.encoder=resnet18 data.size=[64,64] data.test=[synthetic/va,synthetic/nyu]; "
@@ -94,27 +96,47 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _model_config(run: str, overrides: Sequence[str], data: str):
-    """(config, weights path) of a run folder or a weights file, ``data`` as its test set."""
+    """(config, weights path) of a run folder or a weights file, ``data`` as its test set; notes
+    on stderr where an unfinished folder's checkpoint is scored or the run's test_limit reused."""
     path = Path(run)
+    user = parse_overrides(overrides)
     if path.is_dir():
         folder = RunFolder(path)
         if not folder.config.is_file():
             raise ConfigError(f"{path} is not a run folder (no config.yaml)")
         saved = load_yaml_overrides(folder.config)
-        recipe = saved.pop("recipe")
+        recipe = saved.pop("recipe", None)
+        if recipe is None:
+            raise ConfigError(f"{folder.config} names no recipe (an empty or foreign config)")
         weights = run_weights(path)
+        if weights == folder.checkpoint:
+            print(f"note: {path} is unfinished: scoring its latest checkpoint ({folder.checkpoint.name}), not final "
+                  "weights", file=sys.stderr)
+        if saved.get("data.test_limit") is not None and "data.test_limit" not in user:
+            print(f"note: the run's data.test_limit={saved['data.test_limit']} is reused (pass "
+                  "data.test_limit=null for the whole test set)", file=sys.stderr)
     elif path.is_file():
         saved, recipe, weights = {}, "supervised", path
     else:
         raise ConfigError(f"No run folder or weights file at {path}")
-    config = create_recipe(recipe, overrides={**saved, **parse_overrides(overrides), "data.test": [data]}).config
+    config = create_recipe(recipe, overrides={**saved, **user, "data.test": [data]}).config
     return config, weights
 
 
-def _print_metrics(results: dict) -> None:
+def _protocol_words(metrics: dict) -> str:
+    if metrics.get("protocol") == "cross":
+        return "zero-shot (median-scaled, 10 m cap)"
+    if metrics.get("protocol") == "intra":
+        return "intra-dataset (no scaling)"
+    return str(metrics.get("protocol", ""))
+
+
+def _print_metrics(results: dict, label: str) -> None:
     for name, metrics in results.items():
-        print(f"{name} ({metrics.get('protocol', '')}):")
-        print(metrics_table({"": [metrics]}))
+        images = metrics.get("images")
+        count = f", {int(images)} images" if isinstance(images, (int, float)) else ""
+        print(f"{name}: {_protocol_words(metrics)}{count}; MAE and RMSE in metres, δ in %:")
+        print(metrics_table({label: [metrics]}))
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -127,27 +149,40 @@ def _dispatch(args: argparse.Namespace) -> int:
     elif args.command == "run":
         recipe = create_recipe(args.recipe, config_file=args.config, overrides=args.overrides)
         folder = RunFolder(args.out)
-        if folder.finished:
+        if folder.finished and folder.holds(recipe.config):
             print(f"{args.out} is finished: nothing to train; results in {folder.results}")
-        results = recipe.run(args.out)
-        _print_metrics(results)
+        try:
+            results = recipe.run(args.out)
+        except KeyboardInterrupt:
+            print(f"depth-recipes run: interrupted; the same command resumes {args.out} from its last checkpoint",
+                  file=sys.stderr)
+            return 130
+        _print_metrics(results, folder.path.resolve().name)
         print(f"run folder: {args.out} (results.json, model.safetensors, metrics.jsonl)")
     elif args.command == "eval":
         config, weights = _model_config(args.run, args.overrides, args.data)
         results = evaluate_all(load_weights(build_model(config), weights), config)
-        print(json.dumps(results, indent=2)) if args.json else _print_metrics(results)
+        label = Path(args.run).resolve().name if Path(args.run).is_dir() else Path(args.run).name
+        print(json.dumps(results, indent=2)) if args.json else _print_metrics(results, label)
     elif args.command == "ablate":
+        RunFolder(args.out)  # refuses --out ''
         grid = load_grid(args.grid)
         if args.collect:
+            if not (Path(args.out) / "cells").is_dir():
+                raise ConfigError(f"{args.out} holds no cells/ folder: nothing to collect (run the grid first)")
             print("\n".join(map(str, collect(grid, args.out))))
             return 0
         try:
-            return run_grid(grid, args.out, workers=args.workers, backend=args.backend,
-                            ray_address=args.ray_address, threads=args.threads,
-                            gpus_per_cell=args.gpus_per_cell).exit_status
+            status = run_grid(grid, args.out, workers=args.workers, backend=args.backend,
+                              ray_address=args.ray_address, threads=args.threads,
+                              gpus_per_cell=args.gpus_per_cell).exit_status
         except KeyboardInterrupt:
             print(f"depth-recipes ablate: interrupted; the same command resumes {args.out}", file=sys.stderr)
             return 130
+        tables = Path(args.out) / "tables.md"
+        if tables.is_file():
+            print(tables.read_text(), end="")
+        return status
     elif args.command == "demo":
         print(run_demo(args.out))
         print(f"\nreport: {Path(args.out) / 'report.html'}; tables: {Path(args.out) / 'tables.md'}")
@@ -187,9 +222,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _dispatch(args)
     except EXPECTED_ERRORS as error:
-        message = str(error).strip("'\"").splitlines()[0] if str(error) else type(error).__name__
+        message = _message(error)
         print(f"depth-recipes {args.command}: error: {message}", file=sys.stderr)
         return 2
+
+
+def _message(error: BaseException) -> str:
+    """The error's first line; an OSError as its reason and the path it concerns."""
+    if isinstance(error, OSError) and error.strerror:  # str() would lead with "[Errno 28]"
+        where = f": {error.filename}" if error.filename else ""
+        return f"{error.strerror}{where}"
+    return str(error).splitlines()[0] if str(error) else type(error).__name__
 
 
 def _log_to_stderr() -> None:

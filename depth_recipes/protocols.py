@@ -24,7 +24,12 @@ from .recipes.config import RecipeConfig, dataset_cap
 from .training.data import collate, create_test_dataset
 from .training.runtime import bars_disabled
 
-__all__ = ["Protocol", "protocol_for", "evaluate", "evaluate_all", "predict"]
+__all__ = ["Protocol", "protocol_for", "evaluate", "evaluate_all", "predict", "NonFinitePredictionError"]
+
+
+class NonFinitePredictionError(FloatingPointError):
+    """The model predicts NaN or infinite depth: its scores would be meaningless (clamped and
+    median-scaled into a constant), so none are given."""
 
 
 @dataclass(frozen=True)
@@ -62,8 +67,14 @@ def evaluate(model: nn.Module, dataset, protocol: Protocol, size: tuple[int, int
     evaluator = DepthEvaluator(cap=protocol.cap, median_scale=protocol.median_scale, crop=protocol.crop,
                                min_valid_depth=protocol.min_valid_depth)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
-    for batch in tqdm(loader, desc=desc, leave=False, disable=bars_disabled(progress)):
+    for index, batch in enumerate(tqdm(loader, desc=desc, leave=False, disable=bars_disabled(progress))):
         pred = predict(model, batch["image"].to(device), size)
+        if not bool(torch.isfinite(pred).all()):
+            bad = int((~torch.isfinite(pred)).sum())
+            raise NonFinitePredictionError(
+                f"{desc}: the model predicts non-finite depth ({bad} of {pred.numel()} pixels in images "
+                f"{index * batch_size}-{index * batch_size + len(pred) - 1}); its weights hold NaN or inf (a "
+                "diverged run?), so it is not scored")
         evaluator.update(pred.cpu(), batch["depth"], valid=batch["valid"])
     return evaluator.compute()
 

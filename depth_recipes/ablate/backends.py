@@ -179,6 +179,7 @@ class RayBackend:
         if cpus is not None and cpus < 1:
             raise ConfigError(f"Invalid --threads: {cpus} (must be ≥ 1)")
         self.address = address or os.environ.get("RAY_ADDRESS") or None
+        _check_reachable(self.address)  # before the folder is touched
         self.cpus, self.gpus, self.command = cpus or 1, gpus, command
 
     def describe(self) -> str:
@@ -192,7 +193,11 @@ class RayBackend:
             raise ConfigError("--backend ray needs Ray: pip install 'reptile-opt[ray]'") from None
         started = not ray.is_initialized()
         if started:
-            ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            try:
+                ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            except (ConnectionError, ValueError, RuntimeError) as error:
+                raise ConfigError(f"Could not connect to the Ray cluster at --ray-address {self.address}: "
+                                  f"{str(error).splitlines()[0] if str(error) else type(error).__name__}") from None
         task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=2)(run_cell_process)
         pending = {task.remote(cell_spec(cell, out, self.cpus), command=self.command): cell for cell in cells}
         try:
@@ -211,6 +216,22 @@ class RayBackend:
                 ray.cancel(ref, force=True)
             if started:
                 ray.shutdown()
+
+
+def _check_reachable(address: str | None, timeout: float = 10.0) -> None:
+    """A ``host:port`` (or ``ray://host:port``) that takes no TCP connection is refused within
+    ``timeout`` seconds; Ray itself retries for minutes before it gives up."""
+    if not address or address in ("auto", "local"):
+        return
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise ConfigError(f"Invalid --ray-address: {address!r} (expected host:port, ray://host:port, auto or local)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as error:
+        raise ConfigError(f"Could not reach the Ray cluster at --ray-address {address}: "
+                          f"{error.strerror or error}") from None
 
 
 Backend = LocalBackend | RayBackend

@@ -163,6 +163,24 @@ class Grid:
         return next(m for m in self.methods if m.id == method_id)
 
 
+AXIS_KEYS = ("model.encoder", "data.train", "data.test", "seed")  # set by the grid's axes, never by overrides
+_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def _check_id(method_id: str, where: str) -> str:
+    """A method id names cell folders: one path component of letters, digits, ``_.-``."""
+    if not _ID.fullmatch(method_id) or ".." in method_id:
+        raise GridError(f"{where}: invalid id {method_id!r} (it names cell folders: letters, digits, _ . - only, "
+                        "no path separators)")
+    return method_id
+
+
+def _axis_overrides(overrides: Mapping[str, Any], where: str, axes: str) -> None:
+    for key in AXIS_KEYS:
+        if key in overrides:
+            raise GridError(f"{where}: overrides sets {key}, which the grid's axes set; use {axes} instead")
+
+
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", str(text)).strip("-")
 
@@ -187,7 +205,7 @@ def _methods(entries: list, where: str) -> list[Method]:
         overrides = _overrides(spec.overrides)
         if spec.preset is not None:
             overrides["preset"] = spec.preset
-        base_id = spec.id or (name if spec.preset is None else f"{name}-{spec.preset}")
+        base_id = _check_id(spec.id or (name if spec.preset is None else f"{name}-{spec.preset}"), at)
         base_label = spec.label or base_id
         if spec.variants is None:
             methods.append(Method(base_id, base_label, name, overrides, spec.match))
@@ -195,6 +213,9 @@ def _methods(entries: list, where: str) -> list[Method]:
         if not spec.variants:
             raise GridError(f"{at}: variants must be a non-empty mapping {{variant: overrides}}")
         for variant, extra in spec.variants.items():
+            if extra is not None and not isinstance(extra, Mapping):
+                raise GridError(f"{at}: variants.{variant} must be a mapping of overrides (and label:), got "
+                                f"{extra!r}")
             extra = dict(extra or {})
             label = str(extra.pop("label", f"{base_label} ({variant})"))
             methods.append(Method(f"{base_id}-{_slug(variant)}", label, name, {**overrides, **_overrides(extra)},
@@ -244,10 +265,34 @@ def _normalized(source: Mapping[str, Any], where: str) -> dict[str, Any]:
     return source
 
 
+def _check_encoders(names: list, where: str) -> None:
+    """Unknown encoders at parse time (each cell would fail alone otherwise)."""
+    names = [n for n in dict.fromkeys(names) if n is not None]
+    if not names:
+        return
+    import timm  # only here: the rest of grid parsing needs no model code
+
+    for name in names:
+        if not isinstance(name, str) or not timm.is_model(name.split(".")[0]):
+            close = difflib.get_close_matches(str(name), timm.list_models(), n=3)
+            raise GridError(f"{where}: unknown encoder {name!r}{f' (close: {close})' if close else ''}; "
+                            "timm.list_models() lists all")
+
+
+def _check_types(source: Mapping[str, Any], where: str) -> None:
+    """YAML's `no`, `"yes"` or `1` are not booleans here, nor `abc` a count: refused, not coerced."""
+    if "error_variance" in source and not isinstance(source["error_variance"], bool):
+        raise GridError(f"{where}: error_variance must be true or false, got {source['error_variance']!r}")
+    if "panels" in source and (isinstance(source["panels"], bool) or not isinstance(source["panels"], int)
+                               or source["panels"] < 0):
+        raise GridError(f"{where}: panels must be a count of images (an integer ≥ 0), got {source['panels']!r}")
+
+
 def parse_grid(source: Mapping[str, Any], where: str = "grid") -> Grid:
     """A grid from its parsed YAML mapping; every cell's config is resolved (and so checked) here."""
     if not isinstance(source, Mapping):
         raise GridError(f"{where} must hold a mapping (methods:, encoders:, train:, test:, seeds:, ...)")
+    _check_types(source, where)
     spec: GridSpec = _structured(GridSpec, _normalized(source, where), where)
     methods = _methods(spec.methods or [], where)
     by_id = {m.id: m for m in methods}
@@ -256,10 +301,10 @@ def parse_grid(source: Mapping[str, Any], where: str = "grid") -> Grid:
         raise GridError(f"{where} names no test datasets (test: [...])")
     encoders, trains, seeds = list(spec.encoders or []), list(spec.train or []), list(spec.seeds or [])
     shared = _overrides(spec.overrides)
-    for key in ("model.encoder", "data.train", "data.test", "seed"):
-        if key in shared:
-            raise GridError(f"{where}: overrides sets {key}, which the grid's axes set; use encoders:, train:, "
-                            "test:, seeds: instead")
+    _axis_overrides(shared, where, "encoders:, train:, test:, seeds:")
+    for method in methods:
+        _axis_overrides(method.overrides, f"{where}: method {method.id}", "the grid's encoders:, train:, test:, seeds:")
+    _check_encoders([*encoders, *(c.get("encoder") for c in spec.cells or [] if isinstance(c, Mapping))], where)
 
     checked: dict[tuple, dict[str, Any]] = {}  # the seed changes nothing else: check each config once
 
@@ -306,6 +351,7 @@ def parse_grid(source: Mapping[str, Any], where: str = "grid") -> Grid:
                 methods.append(method)
         else:
             raise GridError(f"{at} names neither method: (a methods: id) nor recipe: (a registry name)")
+        _axis_overrides(_overrides(cell.overrides), at, "the cell's encoder:, train:, seed: (test: is the grid's)")
         axes: dict[str, Any] = {}
         for key, values in (("encoder", encoders), ("train", trains), ("seed", seeds)):
             if getattr(cell, key) is not None:
@@ -357,13 +403,27 @@ def _comparisons(entries: list | None, methods: list[Method], where: str) -> lis
     return pairs
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a key given twice in one mapping (YAML keeps the last silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (line {key_node.start_mark.line + 1})", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_grid(path: str | os.PathLike) -> Grid:
     """Parse a grid YAML file (docs/ablation.md)."""
     path = Path(path)
     if not path.is_file():
         raise GridError(f"Grid file not found: {path}")
     try:
-        source = yaml.safe_load(path.read_text())
+        source = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as error:
         raise GridError(f"Could not parse {path}: {str(error).splitlines()[0]}") from None
     return parse_grid(source, str(path))

@@ -63,6 +63,8 @@ def recipe_description(name: str) -> str:
 
 
 def _entry(name: str) -> _Entry:
+    if not isinstance(name, str):
+        raise ConfigError(f"Invalid recipe name: {name!r} (expected one of: {', '.join(_REGISTRY)})")
     if name not in _REGISTRY:
         close = difflib.get_close_matches(name, _REGISTRY, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""

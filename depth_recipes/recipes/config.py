@@ -18,7 +18,8 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
 __all__ = ["ModelConfig", "DataConfig", "MetaConfig", "StageConfig", "GradAccumConfig", "LossConfig",
            "DistributedConfig", "RecipeConfig", "ConfigError", "PRESETS", "build_config", "config_to_yaml",
-           "load_config", "flat_keys", "flatten_overrides", "dataset_cap", "parse_overrides"]
+           "load_config", "config_from_yaml", "config_changes", "flat_keys", "flatten_overrides", "dataset_cap",
+           "parse_overrides", "test_only_datasets"]
 
 PRESETS = ("paper", "authors", "bench")
 OPTIMIZERS = ("adamw", "adam", "sgd")
@@ -113,6 +114,10 @@ class RecipeConfig:
     deterministic: bool = True
     checkpoint_every: int = 200  # optimizer steps between checkpoints
     eval_every: int = 0  # supervised epochs between evaluations on data.test (0: at the end only)
+    # A non-finite loss or weight in any stage: "raise" (the run stops, its last checkpoint kept)
+    # or "skip" the update (the meta stage: the meta-iteration) and go on.
+    on_nonfinite: str = "raise"
+    keep_checkpoint: bool = True  # keep checkpoint.pt (model only, no optimizer) once the run is finished
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     meta: MetaConfig = field(default_factory=MetaConfig)
@@ -181,16 +186,23 @@ def _one_line(error: OmegaConfBaseException, key: str) -> str:
 
 def parse_overrides(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, Any]:
     """``["a.b=1", ...]`` (values parsed as YAML) or a mapping, as ``{"a.b": 1, ...}``."""
-    if isinstance(overrides, Mapping):
-        return dict(overrides)
+    if overrides is None:
+        return {}
+    if isinstance(overrides, Mapping):  # nested sections as dotted keys: an unknown key is named as itself
+        return flatten_overrides(overrides)
+    if isinstance(overrides, (str, bytes)):  # iterating would give its characters
+        raise ConfigError(f"Invalid overrides: {overrides!r} (expected a list of key=value strings or a mapping, "
+                          f"e.g. [{overrides!r}])")
     parsed: dict[str, Any] = {}
     for item in overrides:
-        if "=" not in item or not item.split("=", 1)[0].strip():
+        if not isinstance(item, str) or "=" not in item or not item.split("=", 1)[0].strip():
             raise ConfigError(f"Invalid override {item!r}: expected key=value (e.g. train.epochs=3)")
         try:
             tree = OmegaConf.to_container(OmegaConf.from_dotlist([item]))  # values parse as YAML
-        except OmegaConfBaseException as error:
-            raise ConfigError(f"Invalid override {item!r}: {str(error).splitlines()[0]}") from None
+        except Exception as error:  # OmegaConf's errors and YAML's scanner errors
+            hint = " (quote the whole key=value: the shell splits values at spaces)" if " " not in item and \
+                any(c in item for c in "[{") else ""
+            raise ConfigError(f"Invalid override {item!r}: {str(error).splitlines()[0]}{hint}") from None
         parsed.update(flatten_overrides(tree))
     return parsed
 
@@ -214,7 +226,8 @@ def _check(config: RecipeConfig) -> None:
                "pretrain.schedule": (config.pretrain.schedule, SCHEDULES),
                "distributed.mode": (config.distributed.mode, ("synced", "local")),
                "data.test_split": (config.data.test_split, ("test", "val")),
-               "grad_accum.setting": (config.grad_accum.setting, (1, 2))}
+               "grad_accum.setting": (config.grad_accum.setting, (1, 2)),
+               "on_nonfinite": (config.on_nonfinite, ("raise", "skip"))}
     for key, (value, valid) in choices.items():
         if value not in valid:
             raise ConfigError(f"Invalid {key}: {value!r} (valid: {', '.join(map(str, valid))})")
@@ -244,6 +257,13 @@ def _check(config: RecipeConfig) -> None:
     for key, value in rates.items():
         if value is not None and not 0 <= value < float("inf"):
             raise ConfigError(f"Invalid {key}: {value} (must be finite and ≥ 0)")
+    for section in ("train", "pretrain"):
+        stage = getattr(config, section)
+        if stage.schedule == "cosine" and stage.min_lr > stage.lr:  # the schedule would raise the lr
+            raise ConfigError(f"Invalid {section}.min_lr: {stage.min_lr} is above {section}.lr {stage.lr} "
+                              "(the cosine schedule decays from lr to min_lr)")
+    if not 0 <= config.seed < 2**63:  # torch.manual_seed and the checkpoints take 64-bit seeds
+        raise ConfigError(f"Invalid seed: {config.seed} (expected an integer in [0, 2**63))")
     if not config.data.test:
         raise ConfigError("Invalid data.test: name at least one test dataset")
     from ..data import list_datasets
@@ -251,6 +271,25 @@ def _check(config: RecipeConfig) -> None:
     for name in [config.data.train, *config.data.test]:
         if name not in list_datasets():
             raise ConfigError(f"Unknown dataset {name!r}; valid: {', '.join(list_datasets())}")
+    test_only = test_only_datasets()
+    if config.data.train in test_only:
+        trainable = ", ".join(n for n in list_datasets() if n not in test_only)
+        raise ConfigError(f"Invalid data.train: {config.data.train} is a test-only dataset (it has no training "
+                          f"split); train on one of: {trainable}")
+    for name, options in config.data.options.items():  # a misspelled name would be ignored
+        if name not in list_datasets():
+            close = difflib.get_close_matches(str(name), list_datasets(), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"Unknown dataset {name!r} in data.options{hint}; valid: {', '.join(list_datasets())}")
+        if not isinstance(options, Mapping):
+            raise ConfigError(f"Invalid data.options.{name}: {options!r} (expected a mapping of loader options)")
+
+
+def test_only_datasets() -> set[str]:
+    """The datasets with no training split (VA, and the synthetic presets that stand for test sets)."""
+    from ..data.synthetic import PRESETS as SYNTHETIC
+
+    return {"va", *(f"synthetic/{name}" for name, preset in SYNTHETIC.items() if preset.test_only)}
 
 
 def dataset_cap(name: str) -> float:
@@ -327,10 +366,34 @@ def config_to_yaml(config: RecipeConfig) -> str:
 
 
 def load_config(path: str | Path) -> RecipeConfig:
-    """A resolved config.yaml of a run folder, back as a RecipeConfig."""
-    flat = load_yaml_overrides(path)
+    """A resolved config.yaml of a run folder, back as a RecipeConfig (keys it lacks: their defaults)."""
+    return _saved_config(load_yaml_overrides(path), str(path))
+
+
+def config_from_yaml(text: str, where: str) -> RecipeConfig:
+    """A resolved config saved as YAML text (in a checkpoint or a weights file) as a RecipeConfig."""
+    try:
+        tree = OmegaConf.to_container(OmegaConf.create(text))
+    except Exception as error:
+        raise ConfigError(f"Could not parse the config in {where}: {str(error).splitlines()[0]}") from None
+    if not isinstance(tree, dict):
+        raise ConfigError(f"The config in {where} is not a mapping of config keys")
+    return _saved_config(flatten_overrides(tree), where)
+
+
+def _saved_config(flat: dict[str, Any], where: str) -> RecipeConfig:
     recipe = flat.pop("recipe", None)
     if recipe is None:
-        raise ConfigError(f"{path} names no recipe")
+        raise ConfigError(f"{where} names no recipe (an empty or foreign config)")
     config = OmegaConf.structured(RecipeConfig(recipe=recipe))
-    return OmegaConf.to_object(_merge(config, flat))
+    try:
+        return OmegaConf.to_object(_merge(config, flat))
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
+
+
+def config_changes(saved: RecipeConfig, wanted: RecipeConfig) -> list[str]:
+    """``key: saved → wanted`` for every dotted key whose value differs."""
+    old, new = flatten_overrides(asdict(saved)), flatten_overrides(asdict(wanted))
+    return [f"{key}: {old.get(key)!r} → {new.get(key)!r}" for key in sorted(old.keys() | new.keys())
+            if old.get(key) != new.get(key)]

@@ -1,38 +1,110 @@
-"""The run folder: its files, the config check, checkpoints, weights and results.
+"""The run folder: its files, the config check, the lock, checkpoints, weights and results.
 
 * ``config.yaml``: the resolved config, recipe name included;
 * ``metrics.jsonl``: a row per optimizer update (``stage``, ``epoch``, ``step``, ``loss``, …),
-  appended at every checkpoint;
+  appended at every checkpoint; a non-finite value is written as ``null`` (strict JSON);
 * ``checkpoint.pt``: the model, the stage's optimizer / scheduler / augmentation RNG states
-  (``None`` at a stage boundary), the RNG states and the position in the data;
-* ``model.safetensors`` and ``results.json`` when the run is finished.
+  (``None`` at a stage boundary), the RNG states, the position in the data, the rows of
+  metrics.jsonl it was written after, the resolved config and a digest of all of it;
+* ``model.safetensors`` (its metadata: the resolved config and a digest of the tensors) and
+  ``results.json`` when the run is finished.
 
-Every file is written atomically (``depth_recipes.files``).
+Every file but metrics.jsonl (appended and fsynced) is written atomically
+(``depth_recipes.files``); what is read back is verified (:meth:`RunFolder.load_checkpoint`,
+:meth:`RunFolder.verify_finished`, :meth:`RunFolder.read_metrics`). One process at a time
+trains a folder (:meth:`RunFolder.lock`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
+import io
 import json
+import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+from safetensors.torch import load_file
+from safetensors.torch import save as save_safetensors
 from torch import nn
 
-from ..files import atomic_write, atomic_write_text
-from ..recipes.config import ConfigError, RecipeConfig, config_to_yaml, load_config
+from ..files import atomic_write_bytes, atomic_write_text, remove_stale_temporaries
+from ..recipes.config import ConfigError, RecipeConfig, config_changes, config_from_yaml, config_to_yaml, load_config
 
-__all__ = ["RunFolder", "WeightsFileError", "load_weights", "run_weights"]
+__all__ = ["RunFolder", "RunFolderError", "DamagedFileError", "WeightsFileError", "load_weights", "run_weights",
+           "state_digest"]
+
+LOCK_NAME = ".run.lock"
+# The files a run writes atomically: a killed writer leaves a `.NAME.*.tmp` of one of them.
+WRITTEN = ["config.yaml", "metrics.jsonl", "checkpoint.pt", "model.safetensors", "results.json"]
 
 
 class WeightsFileError(ValueError):
     """A weights file that cannot be loaded into the model (truncated, foreign, another encoder's)."""
 
 
+class RunFolderError(ConfigError):
+    """A run folder that cannot be used as it is (in use, damaged, another run's); names the file."""
+
+
+class DamagedFileError(RunFolderError):
+    """A file of the run folder that is unreadable or fails its digest."""
+
+
+def state_digest(state: Any) -> str:
+    """SHA-256 over a checkpoint's contents (tensors by dtype, shape and bytes; the rest by repr)."""
+    digest = hashlib.sha256()
+
+    def walk(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            tensor = value.detach().cpu().contiguous()
+            digest.update(f"T{tensor.dtype}{tuple(tensor.shape)}".encode())
+            if tensor.numel():
+                digest.update(tensor.reshape(-1).view(torch.uint8).numpy())
+        elif isinstance(value, dict):
+            digest.update(b"{")
+            for key in sorted(value, key=repr):
+                digest.update(repr(key).encode())
+                walk(value[key])
+            digest.update(b"}")
+        elif isinstance(value, (list, tuple)):
+            digest.update(b"[")
+            for item in value:
+                walk(item)
+            digest.update(b"]")
+        else:
+            digest.update(repr(value).encode())
+
+    walk(state)
+    return digest.hexdigest()
+
+
+def _finite(value: Any) -> Any:
+    """A row's non-finite floats as None: strict JSON has no NaN or Infinity."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _first_line(error: BaseException) -> str:
+    lines = str(error).splitlines()
+    return (lines[0] if lines else type(error).__name__)[:120]
+
+
 class RunFolder:
     def __init__(self, path: str | os.PathLike) -> None:
+        if not os.fspath(path).strip():  # Path("") is the current directory
+            raise ConfigError(f"Invalid run folder: {os.fspath(path)!r} (name a folder, e.g. --out runs/my-run)")
         self.path = Path(path)
         self.config = self.path / "config.yaml"
         self.metrics = self.path / "metrics.jsonl"
@@ -42,66 +114,177 @@ class RunFolder:
 
     @property
     def finished(self) -> bool:
+        """Whether the final files are there (:meth:`verify_finished` checks them)."""
         return self.results.is_file() and self.weights.is_file()
 
+    @property
+    def started(self) -> bool:
+        """Whether a run has trained here: a folder with only a config.yaml (a start that failed,
+        or a run killed before its first checkpoint) holds nothing to resume and is free."""
+        return self.checkpoint.is_file() or self.weights.is_file()
+
     # ---- the config ---------------------------------------------------------------------------
+    def saved_config(self) -> RecipeConfig | None:
+        return load_config(self.config) if self.config.is_file() else None
+
     def holds(self, config: RecipeConfig) -> bool:
-        """Whether the folder is empty of runs or holds a run of exactly ``config``."""
-        return not self.config.is_file() or config_to_yaml(load_config(self.config)) == config_to_yaml(config)
+        """Whether the folder is free (no run trained there) or holds a run of exactly ``config``."""
+        saved = self.saved_config() if self.started else None
+        return saved is None or config_to_yaml(saved) == config_to_yaml(config)
 
     def check(self, config: RecipeConfig) -> None:
         """Refuse a folder that holds another run (another recipe, or another config)."""
         if self.holds(config):
             return
-        saved = load_config(self.config)
+        self._refuse(self.saved_config(), config, self.config)
+
+    def _refuse(self, saved: RecipeConfig, config: RecipeConfig, where: Path) -> None:
         if saved.recipe != config.recipe:
-            raise ConfigError(f"{self.path} holds a run of recipe {saved.recipe!r}, not "
-                              f"{config.recipe!r}; choose another --out")
-        raise ConfigError(f"{self.path} holds a run of {saved.recipe} with another config; "
-                          "rerun with the same overrides or choose another --out")
+            raise RunFolderError(f"{self.path} holds a run of recipe {saved.recipe!r} ({where.name}), not "
+                                 f"{config.recipe!r}; choose another --out")
+        changes = config_changes(saved, config)
+        raise RunFolderError(f"{self.path} holds a run of {saved.recipe} with another config ({where.name}; "
+                             f"{'; '.join(changes[:4])}{' …' if len(changes) > 4 else ''}); rerun with the "
+                             "same overrides or choose another --out")
+
+    def check_saved(self, text: str | None, config: RecipeConfig, where: Path) -> None:
+        """Refuse a checkpoint or weights file whose stored config is not ``config``; one with no
+        stored config (older files) only beside a config.yaml that :meth:`check` accepted."""
+        if text is None:
+            if not self.config.is_file():
+                raise RunFolderError(f"{where} holds no config and {self.config} is missing: it cannot be told "
+                                     "which run it is; restore config.yaml or choose another --out")
+            return
+        saved = config_from_yaml(text, str(where))
+        if config_to_yaml(saved) != config_to_yaml(config):
+            self._refuse(saved, config, where)
 
     def write_config(self, config: RecipeConfig) -> None:
-        if not self.config.is_file():
-            atomic_write_text(self.config, config_to_yaml(config))
+        atomic_write_text(self.config, config_to_yaml(config))
+
+    # ---- the lock -----------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the folder's lock (``.run.lock``, flock) or refuse at once: one writer per folder."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        with open(self.path / LOCK_NAME, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                raise RunFolderError(f"{self.path} is in use by another run ({holder}, lock {LOCK_NAME}); wait for "
+                                     "it to end or choose another --out") from None
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"pid {os.getpid()}\n")
+            handle.flush()
+            try:
+                remove_stale_temporaries(self.path, WRITTEN)  # nobody else writes here now
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
 
     # ---- metrics.jsonl ------------------------------------------------------------------------
     def read_metrics(self) -> list[dict]:
+        """The rows; a torn last row (a kill mid-append) is dropped, a bad row elsewhere refused."""
         if not self.metrics.is_file():
             return []
-        return [json.loads(line) for line in self.metrics.read_text().splitlines() if line.strip()]
+        text = self.metrics.read_text()
+        lines = text.splitlines()
+        rows = []
+        for number, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as error:
+                if number == len(lines) and not text.endswith("\n"):
+                    break  # torn by a kill: the checkpoint's row count never included it
+                raise DamagedFileError(f"{self.metrics} line {number} is not a JSON row ({error.msg}); the file is "
+                                     "damaged") from None
+        return rows
 
     def append_metrics(self, rows: list[dict]) -> int:
         """Append ``rows`` durably; the rows in the file."""
         if rows:
             with open(self.metrics, "a") as f:
-                f.writelines(json.dumps(r) + "\n" for r in rows)
+                f.writelines(json.dumps(_finite(r), allow_nan=False) + "\n" for r in rows)
                 f.flush()
                 os.fsync(f.fileno())
         return len(self.read_metrics())
 
     def truncate_metrics(self, lines: int) -> None:
-        """Keep the first ``lines`` rows: a killed run's rows after its last checkpoint are logged again."""
-        rows = self.read_metrics()[:lines]
-        atomic_write_text(self.metrics, "".join(json.dumps(r) + "\n" for r in rows))
+        """Keep the first ``lines`` rows: a killed run's rows after its last checkpoint are logged
+        again. Fewer rows than the checkpoint counted means rows were lost: refused."""
+        rows = self.read_metrics()
+        if len(rows) < lines:
+            raise RunFolderError(f"{self.metrics} holds {len(rows)} rows, but {self.checkpoint.name} was written "
+                                 f"after {lines}: rows were lost (the file was shortened or deleted); restore it, "
+                                 "or delete the folder to train again")
+        atomic_write_text(self.metrics, "".join(json.dumps(_finite(r), allow_nan=False) + "\n"
+                                                for r in rows[:lines]))
 
     # ---- checkpoint, weights, results ---------------------------------------------------------
     def load_checkpoint(self) -> dict[str, Any] | None:
+        """The checkpoint, verified against its digest; a damaged one refused, naming the file."""
         if not self.checkpoint.is_file():
             return None
-        return torch.load(self.checkpoint, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
+        except Exception as error:  # empty, truncated, garbage: torch's messages name no file
+            raise DamagedFileError(f"{self.checkpoint} cannot be read ({_first_line(error)}): it is "
+                                 "damaged; delete it to train the run again") from None
+        if not isinstance(state, dict) or not {"model", "progress", "metrics_lines"} <= state.keys():
+            raise DamagedFileError(f"{self.checkpoint} is not a checkpoint of a run; delete it or choose another --out")
+        digest = state.pop("digest", None)
+        if digest is not None and digest != state_digest(state):
+            raise DamagedFileError(f"{self.checkpoint} is damaged (its contents do not match its digest); delete it "
+                                 "to train the run again")
+        return state
 
     def save_checkpoint(self, state: dict[str, Any]) -> None:
-        atomic_write(self.checkpoint, lambda p: torch.save(state, p))
+        state = {**state, "digest": state_digest(state)}
+        buffer = io.BytesIO()  # serialised first: a full disk is then an OSError of the write
+        torch.save(state, buffer)
+        atomic_write_bytes(self.checkpoint, buffer.getbuffer())
 
-    def write_weights(self, model: nn.Module) -> None:
+    def write_weights(self, model: nn.Module, config: RecipeConfig | None = None) -> None:
         weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        atomic_write(self.weights, lambda p: save_file(weights, str(p)))
+        metadata = {"digest": state_digest(weights)}
+        if config is not None:
+            metadata["config"] = config_to_yaml(config)
+        atomic_write_bytes(self.weights, save_safetensors(weights, metadata))
+
+    def verify_weights(self, config: RecipeConfig) -> None:
+        """Refuse a damaged model.safetensors, or one of another config (its metadata)."""
+        try:
+            with safe_open(str(self.weights), "pt") as f:
+                metadata = f.metadata() or {}
+            weights = load_file(str(self.weights))
+        except Exception as error:
+            raise DamagedFileError(f"{self.weights} cannot be read ({_first_line(error)}): it is "
+                                 "damaged") from None
+        if "digest" in metadata and metadata["digest"] != state_digest(weights):
+            raise DamagedFileError(f"{self.weights} is damaged (its tensors do not match its digest)")
+        self.check_saved(metadata.get("config"), config, self.weights)
 
     def write_results(self, results: dict[str, dict[str, float]]) -> None:
-        atomic_write_text(self.results, json.dumps(results, indent=2))
+        atomic_write_text(self.results, json.dumps(_finite(results), indent=2, allow_nan=False))
 
     def read_results(self) -> dict[str, dict[str, float]]:
-        return json.loads(self.results.read_text())
+        try:
+            results = json.loads(self.results.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise DamagedFileError(f"{self.results} cannot be read ({error}): it is damaged") from None
+        if not isinstance(results, dict):
+            raise DamagedFileError(f"{self.results} does not hold a mapping of test sets to metrics")
+        return results
+
+    def verify_finished(self, config: RecipeConfig) -> None:
+        """A finished folder's weights and results checked before they are returned as ``config``'s."""
+        self.verify_weights(config)
+        self.read_results()
 
 
 def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
@@ -115,9 +298,18 @@ def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
             state = state.get("model", state) if isinstance(state, dict) else state
-        model.load_state_dict(state)
-    except Exception as error:  # truncated, foreign, or another encoder's weights
+    except Exception as error:  # truncated or foreign
         raise WeightsFileError(f"Could not load weights from {path}: {str(error).splitlines()[0]}") from None
+    try:
+        model.load_state_dict(state)
+    except Exception as error:  # another encoder's weights: the model's keys and shapes differ
+        encoder = getattr(model, "encoder_name", None)
+        hint = (f"; built for model.encoder={encoder}, it may be another encoder's weights: pass "
+                "model.encoder=NAME (the one it was trained with)") if encoder else \
+            "; pass model.encoder=NAME (the one it was trained with)"
+        first = str(error).splitlines()
+        detail = next((line.strip() for line in first[1:] if line.strip()), first[0] if first else "")
+        raise WeightsFileError(f"Could not load weights from {path} ({detail[:160]}){hint}") from None
     return model
 
 

@@ -27,7 +27,12 @@ from ..data.transforms import TaskAugmentation
 from ..recipes.stage import Stage
 from .runtime import seed_of
 
-__all__ = ["StageRunner", "SupervisedStage", "ReptileStage", "FirstOrderMAMLStage", "STAGE_RUNNERS", "stage_runner"]
+__all__ = ["DivergedError", "StageRunner", "SupervisedStage", "ReptileStage", "FirstOrderMAMLStage", "STAGE_RUNNERS",
+           "stage_runner"]
+
+class DivergedError(FloatingPointError):
+    """A supervised stage met a non-finite loss or gradient (``on_nonfinite="raise"``)."""
+
 
 LossFn = Callable[[nn.Module, dict], Tensor]  # (model, batch on the CPU) -> the mean loss
 
@@ -42,8 +47,8 @@ class StageRunner(ABC):
     kind: ClassVar[str]
 
     def __init__(self, stage: Stage, model: nn.Module, loss: LossFn, *, updates: int, seed: int, rank: int = 0,
-                 world_size: int = 1, local_mode: bool = False) -> None:
-        self.stage, self.loss, self.seed = stage, loss, seed
+                 world_size: int = 1, local_mode: bool = False, on_nonfinite: str = "raise") -> None:
+        self.stage, self.loss, self.seed, self.on_nonfinite = stage, loss, seed, on_nonfinite
         self.rank, self.world_size, self.local_mode = rank, world_size, local_mode
         self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         self.augment_rng: torch.Generator | None = None
@@ -108,15 +113,31 @@ class SupervisedStage(StageRunner):
 
     def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
         losses: list[float] = []
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
         for batch in batches:
             self.optimizer.zero_grad()
             loss = self.loss(model, batch)
             loss.backward()
-            self.optimizer.step()
+            if self._finite(loss, params):
+                self.optimizer.step()
             losses.append(loss.item())
             if len(losses) == self.batches_per_update:
                 yield {"loss": sum(losses) / len(losses), "lr": self.optimizer.param_groups[0]["lr"]}
                 losses = []
+
+
+    def _finite(self, loss: Tensor, params: list[Tensor]) -> bool:
+        """Whether the loss and gradients are finite (then the step is taken); else raise or skip,
+        as the meta stage does: a diverged run must not go on to report scores."""
+        grads = [p.grad for p in params if p.grad is not None]
+        finite = bool(torch.isfinite(loss)) and all(bool(torch.isfinite(g).all()) for g in grads)
+        if finite:
+            return True
+        if self.on_nonfinite == "raise":
+            raise DivergedError(f"Stage {self.stage.name}: a non-finite loss ({loss.item()}) or gradient; the weights "
+                                "are left as they were before this step. Lower the learning rate, or set "
+                                "on_nonfinite=skip to skip such steps")
+        return False
 
 
 class ReptileStage(StageRunner):
@@ -148,7 +169,8 @@ class ReptileStage(StageRunner):
         settings = self.stage.settings
         inner = torch.optim.SGD(params, lr=settings.inner_lr)  # eq. 1: plain SGD inner steps
         local = {"process_group": torch.distributed.group.WORLD} if self.local_mode else {}
-        return ReptileOptimizer(inner, settings.inner_steps, meta_lr=settings.meta_lr, **local)
+        return ReptileOptimizer(inner, settings.inner_steps, meta_lr=settings.meta_lr, on_nonfinite=self.on_nonfinite,
+                                **local)
 
     @torch.no_grad()
     def _measure_exploration(self, optimizer: ReptileOptimizer) -> None:
@@ -209,6 +231,9 @@ class FirstOrderMAMLStage(StageRunner):
             self.optimizer.zero_grad()
             query_loss = self.loss(model, query)
             query_loss.backward()  # ∇L_query(θ'): the first-order meta-gradient
+            if self.on_nonfinite == "raise" and not math.isfinite(sum(losses) + query_loss.item()):
+                raise DivergedError(f"Stage {self.stage.name}: a non-finite support or query loss; lower "
+                                    "meta.inner_lr or meta.meta_lr")
             self.optimizer.step()  # the (L + 1)-th step: θ ← θ⁰, then the meta step
             yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
                    "query_loss": query_loss.item()}

@@ -10,7 +10,11 @@ holds no optimizer state: the next stage starts afresh from its weights.
 
 from __future__ import annotations
 
+import logging
 import os
+import shutil
+import sys
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -22,15 +26,17 @@ from tqdm.auto import tqdm
 
 from ..losses import DepthLoss
 from ..models import DepthNet
-from ..recipes.config import ConfigError, RecipeConfig
+from ..recipes.config import ConfigError, RecipeConfig, config_to_yaml
 from ..recipes.stage import Stage
 from .data import EpochOrder, create_train_dataset, epoch_loader, median_depth
 from .loggers import MetricsLogger
-from .run_folder import RunFolder
+from .run_folder import DamagedFileError, RunFolder
 from .runtime import bars_disabled, init_distributed, resolve_device, seed_everything, seed_of
 from .stages import StageRunner, stage_runner
 
 __all__ = ["Trainer", "build_model", "Evaluate"]
+
+logger = logging.getLogger(__name__)
 
 # (model, config, progress) -> {test dataset: metrics}: the evaluation layer's evaluate_all.
 Evaluate = Callable[..., dict[str, dict[str, float]]]
@@ -39,10 +45,13 @@ Evaluate = Callable[..., dict[str, dict[str, float]]]
 def build_model(config: RecipeConfig, init_depth: float | None = None) -> DepthNet:
     """The run's DepthNet; ``init_depth`` (metres) overrides ``model.init_depth``."""
     init_depth = config.model.init_depth if init_depth is None else init_depth
-    return DepthNet(config.model.encoder, pretrained=config.model.pretrained,
-                    pretrained_path=config.model.pretrained_path, min_depth=config.model.min_depth,
-                    max_depth=config.model.max_depth, init_depth=init_depth,
-                    layer_scale_init=config.model.layer_scale_init)
+    try:
+        return DepthNet(config.model.encoder, pretrained=config.model.pretrained,
+                        pretrained_path=config.model.pretrained_path, min_depth=config.model.min_depth,
+                        max_depth=config.model.max_depth, init_depth=init_depth,
+                        layer_scale_init=config.model.layer_scale_init)
+    except ValueError as error:  # an unknown encoder, a depth range that cannot hold: the config's
+        raise ConfigError(f"model: {str(error).splitlines()[0]}") from None
 
 
 def _position(stage: int, epoch: int = 0, update: int = 0, step: int = 0) -> dict[str, int]:
@@ -76,7 +85,8 @@ class Trainer:
         stage = self.stages[index]
         return stage_runner(stage)(stage, model, self.loss, updates=updates, seed=self.config.seed, rank=self.rank,
                                    world_size=self.world_size,
-                                   local_mode=self.world_size > 1 and self.config.distributed.mode == "local")
+                                   local_mode=self.world_size > 1 and self.config.distributed.mode == "local",
+                                   on_nonfinite=self.config.on_nonfinite)
 
     def loader(self, dataset: Dataset, index: int, epoch: int, start: int, stop: int):
         """Batches ``start`` to ``stop`` of stage ``index``'s order in ``epoch``."""
@@ -89,22 +99,60 @@ class Trainer:
 
     # ---- the run ------------------------------------------------------------------------------
     def fit(self) -> dict[str, dict[str, float]]:
-        """Train (or resume) and evaluate; returns the results written to results.json."""
+        """Train (or resume) and evaluate; returns the results written to results.json.
+
+        The folder is checked (config, stored configs, digests) and the data and model are built
+        before anything is written, so a refused start leaves no trace; one process at a time
+        trains a folder (its lock), and a second is refused."""
         self.run.check(self.config)
-        if self.run.finished:
+        if self.rank != 0:
+            return self._fit()
+        created = not self.run.path.exists()
+        try:
+            with self.run.lock():
+                return self._fit()
+        except BaseException:
+            if created and self.run.path.is_dir() and not self.run.started:  # a refused start claims nothing
+                shutil.rmtree(self.run.path, ignore_errors=True)
+            raise
+
+    def _finished_results(self) -> dict[str, dict[str, float]] | None:
+        """A finished folder's results, verified; None where only the final files need rewriting
+        (damaged beside a final checkpoint, which this run then re-evaluates)."""
+        try:
+            self.run.verify_finished(self.config)
             return self.run.read_results()
+        except DamagedFileError as error:
+            checkpoint = self.run.load_checkpoint()
+            if checkpoint is None or checkpoint["progress"]["stage"] < len(self.stages):
+                raise
+            logger.warning("%s; writing the final files again from %s", error, self.run.checkpoint)
+            return None
+
+    def _fit(self) -> dict[str, dict[str, float]]:
+        if self.run.finished:
+            results = self._finished_results()
+            if results is not None:
+                return results
         checkpoint = self.run.load_checkpoint()
-        self.run.path.mkdir(parents=True, exist_ok=True)
-        if self.rank == 0:
-            self.run.write_config(self.config)
+        if checkpoint is not None:
+            self.run.check_saved(checkpoint.get("config"), self.config, self.run.checkpoint)
+            if self.rank == 0 and len(self.run.read_metrics()) < checkpoint["metrics_lines"]:
+                self.run.truncate_metrics(checkpoint["metrics_lines"])  # refuses, naming the file
         seed_everything(self.config.seed, self.config.deterministic)
         train_data = create_train_dataset(self.config) if checkpoint is None or \
             checkpoint["progress"]["stage"] < len(self.stages) else None
+        start = checkpoint["progress"]["stage"] if checkpoint is not None else 0
+        for index in range(start, len(self.stages)):
+            self._updates_per_epoch(index, train_data)  # a stage that cannot train: refused now
         init_depth = self.config.model.init_depth
         if init_depth is None and checkpoint is None:  # a resumed run loads its weights instead
             init_depth = min(max(median_depth(train_data), self.config.model.min_depth * 1.01),
                              self.config.model.max_depth * 0.99)
         model = build_model(self.config, init_depth).to(self.device)
+        self._dry_run(model)
+        if self.rank == 0:
+            self.run.write_config(self.config)
         position = _position(0)
         if checkpoint is not None:
             model.load_state_dict(checkpoint["model"])
@@ -123,8 +171,10 @@ class Trainer:
         self._save_checkpoint(model, _position(len(self.stages)))
         if self.rank == 0:  # the ranks hold the same weights: one evaluates and writes
             results = self.evaluate(model, self.config, progress=self.progress)
-            self.run.write_weights(model)
+            self.run.write_weights(model, self.config)
             self.run.write_results(results)
+            if not self.config.keep_checkpoint:
+                self.run.checkpoint.unlink(missing_ok=True)
         self.logger.close()
         if self.world_size > 1:
             torch.distributed.barrier()
@@ -143,17 +193,41 @@ class Trainer:
             "rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
             "metrics_lines": lines,
+            "config": config_to_yaml(self.config),  # the folder's identity travels with its state
         })
+
+    def _updates_per_epoch(self, index: int, dataset: Dataset) -> int:
+        stage = self.stages[index]
+        batches = len(dataset) // self.world_size // stage.batch_size
+        updates = batches // stage.batches_per_update
+        if stage.epochs and updates == 0:
+            section = {"reptile": "meta", "fomaml": "meta"}.get(stage.kind, stage.name)
+            section = section if section in ("meta", "train", "pretrain") else "train"
+            raise ConfigError(f"Stage {stage.name}: {len(dataset)} training images make no full update "
+                              f"({stage.batches_per_update} batch(es) of {section}.batch_size={stage.batch_size} "
+                              f"on each of {self.world_size} process(es)); lower {section}.batch_size or raise "
+                              "data.train_limit")
+        return updates
+
+    def _dry_run(self, model: nn.Module) -> None:
+        """One image through the model (eval mode, no grad: no state changes), so an encoder that
+        cannot take ``data.size`` is a config error before the folder is written."""
+        was_training = model.training
+        model.eval()
+        try:
+            with torch.no_grad():
+                model(torch.zeros(1, 3, *self.config.data.size, device=self.device))
+        except (AssertionError, RuntimeError, ValueError) as error:
+            message = str(error).splitlines()[0] if str(error) else type(error).__name__
+            raise ConfigError(f"model.encoder={self.config.model.encoder} cannot take data.size="
+                              f"{list(self.config.data.size)}: {message[:200]}") from None
+        finally:
+            model.train(was_training)
 
     def _run_stage(self, index: int, model: nn.Module, dataset: Dataset, position: dict,
                    checkpoint: dict[str, Any] | None) -> None:
         stage = self.stages[index]
-        batches = len(dataset) // self.world_size // stage.batch_size
-        updates_per_epoch = batches // stage.batches_per_update
-        if stage.epochs and updates_per_epoch == 0:
-            raise ConfigError(f"Stage {stage.name}: {len(dataset)} training images make no full update "
-                              f"({stage.batches_per_update} batch(es) of {stage.batch_size} on each of "
-                              f"{self.world_size} process(es)); lower the batch size or raise data.train_limit")
+        updates_per_epoch = self._updates_per_epoch(index, dataset)
         runner = self.runner(index, model, updates_per_epoch * stage.epochs)
         # A checkpoint of a stage boundary holds no optimizer state: the stage starts afresh there.
         if checkpoint is not None and checkpoint["optimizer"] is not None:
@@ -165,8 +239,12 @@ class Trainer:
                    desc=f"{self.config.recipe}: {stage.name}", unit="update", leave=False,
                    disable=True if self.rank != 0 else bars_disabled(self.progress))
         since_checkpoint = 0
+        # Off a terminal (nohup, Slurm) tqdm hides itself: a plain line per epoch instead.
+        lines = self.rank == 0 and self.progress is None and not sys.stderr.isatty()
+        began, first_epoch = time.monotonic(), position["epoch"]
         for epoch in range(position["epoch"], stage.epochs):
             start = position["update"] if epoch == position["epoch"] else 0
+            epoch_losses: list[float] = []
             loader = self.loader(dataset, index, epoch, start * stage.batches_per_update,
                                  updates_per_epoch * stage.batches_per_update)
             for update, row in enumerate(runner.updates(net, loader), start + 1):
@@ -175,11 +253,18 @@ class Trainer:
                 self.logger.log({"stage": stage.name, "epoch": epoch, "step": position["step"], **row})
                 bar.update()
                 bar.set_postfix(loss=f"{row['loss']:.4f}", refresh=False)
+                epoch_losses.append(row["loss"])
                 since_checkpoint += stage.steps_per_update
                 if since_checkpoint >= self.config.checkpoint_every:
                     self._save_checkpoint(model, position, runner)
                     since_checkpoint = 0
             position = _position(index, epoch + 1, 0, position["step"])
+            if lines:
+                elapsed = time.monotonic() - began
+                eta = elapsed / (epoch + 1 - first_epoch) * (stage.epochs - epoch - 1)
+                loss = sum(epoch_losses) / len(epoch_losses) if epoch_losses else float("nan")
+                logger.info("%s: %s epoch %d/%d, loss %.4f, %.0f s elapsed, ETA %.0f s", self.config.recipe,
+                            stage.name, epoch + 1, stage.epochs, loss, elapsed, eta)
             if stage.evaluated and self.config.eval_every and (epoch + 1) % self.config.eval_every == 0:
                 self.logger.log({"stage": "eval", "epoch": epoch, "step": position["step"],
                                  **{f"{k}/{name}": v for name, m in self.evaluate(model, self.config,
