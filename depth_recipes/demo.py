@@ -1,30 +1,35 @@
 """The main job (``make demo``): meta-initialization against DSL and a compute-matched DSL.
 
-On the embedded synthetic presets, on a CPU in a few minutes: a ResNet-18 DepthNet at 64 × 64 is
-trained on the low-variety ``synthetic/replica`` preset three ways,
+On the embedded synthetic presets, on a CPU in a few minutes: a ResNet-18 DepthNet from random
+initialisation is trained by the benchmark protocol (``preset=bench``, on half its training
+images: 1,024 renders of 128 HM3D-stand-in rooms at 48 × 48) three ways,
 
-* ``supervised`` (DSL),
+* ``supervised`` (DSL: AdamW 1e-3, cosine),
 * ``supervised`` for as many gradient steps and images as ``meta_init``'s two stages together
-  (its meta stage takes L = 4 inner steps per batch, so its epochs count four times),
-* ``meta_init`` (Algorithm 1: Reptile prior learning, then DSL),
+  (its meta stage takes L = 4 inner steps per batch, so its epoch counts four times),
+* ``meta_init`` (Algorithm 1: one epoch of Reptile at the piloted α, then the same DSL),
 
-and tested zero-shot on ``synthetic/va`` and ``synthetic/nyu`` (median scaling, 10 m cap). The
-schedule is the paper's shortened (2 meta + 6 supervised epochs instead of 5 + 15) and its batch
-(K = 8 instead of 50) so that it fits here; everything else is the paper preset. The three runs
-are a one-seed grid (``depth_recipes.ablate``) whose cells live under ``OUT/cells/``.
+and tested zero-shot on ``synthetic/va``, ``synthetic/nyu`` and ``synthetic/replica`` (median
+scaling, 10 m cap), beside a constant prediction. The three runs are a one-seed grid
+(``depth_recipes.ablate``) whose cells live under ``OUT/cells/``, two at a time.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import statistics
 from pathlib import Path
 
-from .ablate import Grid, finished_results, parse_grid, run_grid
+from .ablate import Grid, ablation_table, finished_results, parse_grid, run_grid
 from .ablate.collect import cell_folder
 from .ablate.report import depth_panels
 from .files import atomic_write_text
+from .gates import constant_scores
+from .protocols import protocol_for
 from .recipes import Recipe
-from .report import comparison_table, loss_curves_figure, write_html_report
+from .report import loss_curves_figure, write_html_report
+from .training import create_test_dataset
 
 __all__ = ["DEMO_OVERRIDES", "DemoError", "demo_grid", "demo_recipes", "run_demo"]
 
@@ -32,18 +37,18 @@ __all__ = ["DEMO_OVERRIDES", "DemoError", "demo_grid", "demo_recipes", "run_demo
 class DemoError(RuntimeError):
     """A run of the demo failed; the message names its log."""
 
+# The benchmark protocol (preset=bench) on half its training images and half its test images,
+# so that the three runs fit in a few minutes on two cores (one run per core).
 DEMO_OVERRIDES = {
+    "preset": "bench",
     "model.encoder": "resnet18",
-    "data.train": "synthetic/replica",
-    "data.test": ["synthetic/va", "synthetic/nyu"],
-    "data.size": [64, 64],
-    "data.options": {"synthetic/replica": {"views_per_environment": 16},  # 14 train rooms, 224 images
-                     "synthetic/va": {"views_per_environment": 4},  # 30 rooms, 120 images
-                     "synthetic/nyu": {"views_per_environment": 3}},  # 60 rooms, 180 images
-    "meta.epochs": 2, "meta.batch_size": 8,
-    "train.epochs": 6, "train.batch_size": 8,
-    "checkpoint_every": 100,
+    "data.train": "synthetic/hm3d",
+    "data.test": ["synthetic/va", "synthetic/nyu", "synthetic/replica"],
+    "data.train_limit": 1024,
+    "data.test_limit": 120,
+    "checkpoint_every": 256,
 }
+DEMO_GATE = 0.9  # every demo run's zero-shot AbsRel ≤ 0.9 × the constant prediction's
 DSL, MATCHED, META = "DSL", "DSL, compute-matched", "+Meta (meta_init)"
 AXES = ("model.encoder", "data.train", "data.test", "seed")  # the grid's axes, not its overrides
 
@@ -66,46 +71,94 @@ def demo_recipes(overrides: dict | None = None) -> dict[str, tuple[Recipe, str]]
     return {cell.method.label: (cell.recipe(), f"cells/{cell.name}") for cell in demo_grid(overrides).cells}
 
 
-def _verdict(rows: dict, test: str, baseline: str) -> str:
-    meta, base = rows[META][0], rows[baseline][0]
-    better = sum((meta[k] > base[k]) if k.startswith("delta") else (meta[k] < base[k])
-                 for k in ("mae", "abs_rel", "rmse", "delta1", "delta2", "delta3"))
-    return f"{test}: +Meta beats {baseline} on {better} of 6 metrics"
+def _meta_activity(rows: list[dict]) -> tuple[float, float, int]:
+    """Median inner-loop loss drop and exploration distance ‖θᴸ − θ⁰‖ over the meta-iterations."""
+    meta = [r for r in rows if r.get("stage") == "meta" and r.get("loss_drop") is not None]
+    if not meta:
+        return math.nan, math.nan, 0
+    return (statistics.median(r["loss_drop"] for r in meta), statistics.median(r["explore_distance"] for r in meta),
+            len(meta))
 
 
-def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, panels: int = 3) -> str:
-    """Train (or resume) the three runs, write ``tables.md``, ``report.html`` and ``results.json``;
-    the summary text. A run that fails raises :class:`DemoError` naming its log."""
+def _gate_line(results: dict, constants: dict, zero_shot: list[str]) -> str:
+    ratios = {(label, test): results[label][test]["abs_rel"] / constants[test]["abs_rel"]
+              for label in results for test in zero_shot}
+    failed = [f"{label} on {test} ({ratio:.2f}×)" for (label, test), ratio in ratios.items() if ratio > DEMO_GATE]
+    worst = max(ratios.values())
+    if failed:
+        return (f"Learning gate FAILED: zero-shot AbsRel above {DEMO_GATE}× the constant prediction's for "
+                f"{', '.join(failed)}; those runs have not learned enough depth for their comparison to mean much.")
+    return (f"Learning gate passed: every run's zero-shot AbsRel is ≤ {DEMO_GATE}× the constant prediction's "
+            f"(worst {worst:.2f}×), so the runs learned depth beyond a global scale.")
+
+
+def _verdict(results: dict, zero_shot: list[str]) -> str:
+    def change(label: str, test: str) -> float:
+        base = results[label][test]["abs_rel"]
+        return 100 * (results[META][test]["abs_rel"] - base) / base
+
+    matched = ", ".join(f"{change(MATCHED, t):+.1f} %" for t in zero_shot)
+    plain = ", ".join(f"{change(DSL, t):+.1f} %" for t in zero_shot)
+    wins = sum(change(MATCHED, t) < 0 for t in zero_shot)
+    return (f"Against the compute-matched DSL, +Meta changes zero-shot AbsRel by {matched} on "
+            f"{', '.join(zero_shot)} (against plain DSL: {plain}); it is better on {wins} of {len(zero_shot)}. "
+            "One seed per method gives no interval: differences of a few percent are within what another seed "
+            "moves, so read this as the pipeline at work and take the evidence from the paired 5-seed grids "
+            "in docs/results.md.")
+
+
+def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, panels: int = 3,
+             workers: int = 2) -> str:
+    """Train (or resume) the three runs (``workers`` at a time, one thread each), write
+    ``tables.md``, ``report.html`` and ``results.json``; the summary text. A run that fails raises
+    :class:`DemoError` naming its log."""
     out = Path(out)
     grid = demo_grid(overrides)
-    outcome = run_grid(grid, out, outputs=False)
+    outcome = run_grid(grid, out, workers=workers, threads=1, outputs=False)
     if outcome.failed:
         failed = outcome.failed[0]
         raise DemoError(f"demo run {failed.cell} failed: {failed.message} (log: {failed.log})")
     cells = {cell.method.label: cell for cell in grid.cells}
     results = {cell.method.label: result for cell, result in finished_results(grid, out)}
     config = cells[META].recipe().config
-    tables, verdicts = [], []
+    constants = constant_scores(config)
+    zero_shot = [t for t in config.data.test if protocol_for(config.data.train, t).median_scale]
+    tables = []
     for test in config.data.test:
-        rows = {label: [results[label][test]] for label in cells}
-        tables.append((f"{config.data.train} → {test} (zero-shot: median scaling, 10 m cap)",
-                       comparison_table(rows, META, [DSL, MATCHED])))
-        verdicts += [_verdict(rows, test, DSL), _verdict(rows, test, MATCHED)]
-    header = (f"{config.model.encoder} at {config.data.size[0]}×{config.data.size[1]}, trained on "
-              f"{config.data.train}, seed {config.seed}, one run per method (no spread: see docs/results.md)")
+        rows = {label: {config.seed: results[label][test]} for label in cells}
+        table, _ = ablation_table(rows, [(META, DSL), (META, MATCHED)], constant=constants[test])
+        kind = "zero-shot: median scaling, 10 m cap" if test in zero_shot else "intra-dataset: no scaling"
+        tables.append((f"{config.data.train} → {test} ({kind}, {len(create_test_dataset(config, test))} images)",
+                       table))
+    drop, distance, iterations = _meta_activity(cell_folder(out, cells[META]).read_metrics())
+    activity = (f"The meta stage acted: over its {iterations} meta-iterations the L = {config.meta.inner_steps} "
+                f"inner steps (α = {config.meta.inner_lr:g}) lowered the batch loss by {100 * drop:.1f} % in the "
+                f"median one and moved the weights by ‖θᴸ − θ⁰‖ = {distance:.3f} (median).")
+    header = (f"{config.model.encoder} at {config.data.size[0]}×{config.data.size[1]} from random initialisation, "
+              f"trained on {config.data.train} ({config.data.train_limit} images) by the benchmark protocol "
+              f"(preset=bench, half its data), seed {config.seed}, one run per method. Errors (MAE, AbsRel, RMSE, "
+              "in metres where they have units): lower is better; δ (%): higher is better; Δ: +Meta's change "
+              "against the row named, in % of it (δ: in percentage points).")
+    verdict = _verdict(results, zero_shot)
+    gate = _gate_line(results, constants, zero_shot)
     summary = "\n\n".join([header, *(f"### {heading}\n\n{table.to_markdown()}" for heading, table in tables),
-                           "\n".join(verdicts)])
+                           gate, activity, f"**Verdict**: {verdict}"])
     atomic_write_text(out / "tables.md", summary + "\n")
 
     curves = {label: cell_folder(out, cell).read_metrics() for label, cell in cells.items()}
-    figure, _ = depth_panels(cells, out, config.data.test[0], panels)
+    panel_sections = []
+    for test in config.data.test:
+        figure, shown = depth_panels(cells, out, test, panels)
+        panel_sections.append((f"Depth on {test}", f"predictions {shown}; depth and |error| in metres", figure))
     write_html_report(out / "report.html", "reptile-opt demo: meta-initialization vs DSL", [
         ("Setup", header, None),
-        *[(f"Table {i + 1}", "", table) for i, (_, table) in enumerate(tables)],
-        ("Verdict", "; ".join(verdicts), None),
+        *[(heading, "lower is better for MAE, AbsRel, RMSE; higher for δ; Δ of a single seed has no interval",
+           table) for heading, table in tables],
+        ("Verdict", f"{verdict} {gate} {activity}", None),
         ("Training loss", "meta stage: mean loss of the L inner steps per meta-iteration; DSL and the compute-matched "
-         "DSL share seed and data order, so their curves coincide until DSL ends", loss_curves_figure(curves)),
-        (f"Depth on {config.data.test[0]}", "predictions median-scaled as the zero-shot protocol scores them", figure),
+         "DSL share seed and data order, so their curves coincide until DSL ends (dashed: the later-drawn run)",
+         loss_curves_figure(curves)),
+        *panel_sections,
     ])
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     return summary

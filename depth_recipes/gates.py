@@ -9,7 +9,7 @@ the same test images, against these gates:
 * zero-shot (median-scaled) test sets: ≤ 0.85 × the constant's AbsRel;
 * intra-dataset test sets: ≤ 0.6 × the constant's.
 
-The constant is the training set's median depth (:func:`depth_recipes.train.median_depth`, the
+The constant is the training set's median depth (:func:`depth_recipes.training.median_depth`, the
 value the decoder starts at); under median scaling any constant scores the same.
 """
 
@@ -22,7 +22,7 @@ import torch
 from .metrics import DepthEvaluator
 from .protocols import protocol_for
 from .recipes.config import RecipeConfig
-from .train import create_test_dataset, create_train_dataset, median_depth
+from .training import create_test_dataset, create_train_dataset, median_depth
 
 __all__ = ["GATES", "Gate", "constant_scores", "check_gates"]
 

@@ -106,42 +106,71 @@ def _png(figure) -> str:
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
+# Line styles cycle with the colours, so that curves which coincide (DSL under its compute-matched
+# twin until DSL ends) stay distinguishable.
+LINE_STYLES = ("-", "--", ":", "-.")
+
+
+def _log_axis(ax) -> None:
+    """Readable ticks on a log y axis: plain numbers at 1-2-5 steps, no 10^x labels."""
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    formatter = ScalarFormatter()
+    formatter.set_scientific(False)
+    ax.yaxis.set_major_formatter(formatter)
+    ax.yaxis.set_minor_locator(LogLocator(base=10, subs="auto"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.grid(True, which="major", alpha=0.3)
+
+
 def loss_curves_figure(curves: Mapping[str, Sequence[Mapping]]):
     """One panel per stage; each run's training loss against its step in that stage."""
     stages = sorted({row["stage"] for rows in curves.values() for row in rows if "loss" in row})
     figure, axes = _figure(1, max(len(stages), 1), (5 * max(len(stages), 1), 3.2))
     for ax, stage in zip(axes[0], stages, strict=False):  # no stage at all: one empty panel
-        for label, rows in curves.items():
+        for index, (label, rows) in enumerate(curves.items()):
             points = [(r["step"], r["loss"]) for r in rows if r["stage"] == stage and "loss" in r]
             if points:
                 steps, losses = zip(*points, strict=True)
-                ax.plot(steps, losses, label=label, linewidth=1)
-        ax.set(title=f"{stage} stage", xlabel="optimizer step", ylabel="training loss (L2)", yscale="log")
+                ax.plot(steps, losses, label=label, linewidth=1.2, linestyle=LINE_STYLES[index % len(LINE_STYLES)])
+        ax.set(title=f"{stage} stage", xlabel="optimizer step", ylabel="training loss (L2, m²)")
+        _log_axis(ax)
         ax.legend(fontsize=7)
     return figure
 
 
 def depth_panels_figure(images: torch.Tensor, gts: torch.Tensor, valid: torch.Tensor,
                         predictions: Mapping[str, torch.Tensor], cap: float = 10.0):
-    """Rows: test images; columns: image, ground truth, then each method's prediction and |error|."""
+    """Rows: test images; columns: image, ground truth, then each method's prediction and |error|.
+
+    Depth panels of a row share one colour scale and its error panels another; each scale has a
+    colour bar in metres at the row's end (invalid ground truth is blank).
+    """
     columns = ["image", "ground truth"] + [c for m in predictions for c in (m, f"|error| {m}")]
     n = images.shape[0]
-    figure, axes = _figure(n, len(columns), (1.7 * len(columns), 1.8 * n))
+    figure, axes = _figure(n, len(columns) + 2, (1.7 * len(columns) + 1.4, 1.8 * n))
     for i in range(n):
         mask = valid[i, 0].bool()
         vmax = float(gts[i, 0][mask].max()) if mask.any() else cap
+        depth_style, error_style = dict(cmap="magma_r", vmin=0, vmax=vmax), dict(cmap="viridis", vmin=0, vmax=vmax / 4)
         panels = [(images[i].permute(1, 2, 0).clamp(0, 1), {}),
-                  (torch.where(mask, gts[i, 0], torch.nan), dict(cmap="magma_r", vmin=0, vmax=vmax))]
+                  (torch.where(mask, gts[i, 0], torch.nan), depth_style)]
         for pred in predictions.values():
-            panels.append((pred[i, 0], dict(cmap="magma_r", vmin=0, vmax=vmax)))
-            panels.append((torch.where(mask, (pred[i, 0] - gts[i, 0]).abs(), torch.nan),
-                           dict(cmap="viridis", vmin=0, vmax=vmax / 4)))
-        for ax, (panel, style), title in zip(axes[i], panels, columns, strict=True):
-            ax.imshow(panel.numpy(), **style)
+            panels.append((pred[i, 0], depth_style))
+            panels.append((torch.where(mask, (pred[i, 0] - gts[i, 0]).abs(), torch.nan), error_style))
+        shown = {}
+        for ax, (panel, style), title in zip(axes[i], panels, columns, strict=False):
+            shown[id(style)] = ax.imshow(panel.numpy(), **style)
             ax.set_xticks([])
             ax.set_yticks([])
             if i == 0:
                 ax.set_title(title, fontsize=7)
+        for ax, style, label in ((axes[i][-2], depth_style, "depth (m)"), (axes[i][-1], error_style, "|error| (m)")):
+            ax.set_axis_off()
+            if id(style) in shown:
+                figure.colorbar(shown[id(style)], ax=ax, fraction=0.9, label=label).ax.tick_params(labelsize=6)
     return figure
 
 
@@ -162,7 +191,8 @@ def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: 
             x = np.arange(1, n + 1)
             ax.plot(x, values.mean(0), label=f"{label} ({len(series)} seeds)", linewidth=1.2)
             ax.fill_between(x, values.min(0), values.max(0), alpha=0.2)
-        ax.set(title=f"meta stage: {key}", xlabel="meta-iteration", ylabel="training loss (L2)", yscale="log")
+        ax.set(title=f"meta stage: {key}", xlabel="meta-iteration", ylabel="training loss (L2, m²)")
+        _log_axis(ax)
         ax.legend(fontsize=7)
     return figure
 

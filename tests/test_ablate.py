@@ -346,12 +346,14 @@ def test_results_csv(ran):
 def test_tables_md(ran):
     text = (ran[0] / "tables.md").read_text()
     assert text.index("## Intra-dataset") < text.index("## Zero-shot cross-dataset")
-    assert "### synthetic/replica → synthetic/replica (intra-dataset)" in text
+    assert "### synthetic/replica → synthetic/replica (intra-dataset: no scaling)" in text
     assert "### synthetic/replica → synthetic/va (zero-shot cross-dataset: median scaling, 10 m cap)" in text
     assert "| method | n | MAE | AbsRel | RMSE | δ1 % | δ2 % | δ3 % |" in text
     rows = [line for line in text.splitlines() if line.startswith("| supervised | 2 |")]
     assert len(rows) == 2 and all(line.count(" ± ") == 6 for line in rows)
-    assert text.count("| meta_init vs supervised, Δ% |") == 2
+    assert text.count("| meta_init vs supervised, Δ | 2 |") == 2  # paired over 2 seeds
+    assert text.count("| constant prediction (training median) |") == 2
+    assert text.count("* meta_init vs supervised: AbsRel ") == 2 and "Learning gate (intra-dataset" in text
     assert "4 of 5 cells finished; seeds [0, 1, 7]" in text
 
 
@@ -435,3 +437,20 @@ def test_ray_backend(tmp_path, monkeypatch):
     assert all(o.host for o in result.outcomes)
     assert len(read_csv(tmp_path / "results.csv")) == 2
 
+
+def test_table_comparisons_are_paired_by_seed_and_holm_adjusted():
+    from depth_recipes.ablate.tables import ablation_table
+
+    base = {s: {"abs_rel": 0.40 + 0.05 * s, "rmse": 1.0 + 0.1 * s} for s in range(5)}
+    # 2 % better on every seed, with a little noise: clear when paired, lost under the seeds' spread
+    treated = {s: {"abs_rel": base[s]["abs_rel"] * (0.98 + 0.002 * (s % 2)), "rmse": base[s]["rmse"] + 0.1}
+               for s in range(5)}
+    metrics = (("abs_rel", "AbsRel", 1.0), ("rmse", "RMSE", 1.0))
+    table, cells = ablation_table({"dsl": base, "meta": treated}, [("meta", "dsl")], metrics,
+                                  constant={"abs_rel": 0.8, "rmse": 2.0})
+    abs_rel, rmse = cells["meta vs dsl"]
+    assert abs_rel.stats.n == 5 and abs_rel.stats.ci_high < 0 and abs_rel.significant
+    assert abs_rel.p_holm == pytest.approx(min(1.0, 2 * abs_rel.stats.p_t))  # the smaller of two p-values
+    assert rmse.stats.p_t is None and "(no spread)" in str(rmse) and not rmse.significant  # every seed +0.1
+    assert str(abs_rel).startswith("-1.") and str(abs_rel).endswith("*")
+    assert table.rows[-1][0] == "constant prediction (training median)" and table.rows[-1][2] == "0.800"

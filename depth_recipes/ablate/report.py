@@ -52,8 +52,9 @@ def write_report(grid: Grid, out: Path) -> Path:
     if failed:
         sections.append(("Failed cells", "; ".join(f"{s['cell']}: {s['message']} (log {s['log']})" for s in failed),
                          None))
-    for _, heading, table in grid_tables(grid, out):
-        sections.append((heading, f"mean ± std over seeds; {COMPARISON_NOTE}", table))
+    for entry in grid_tables(grid, out):
+        sections.append((entry.heading, f"mean ± std over seeds; {COMPARISON_NOTE}. " + " ".join(entry.summary),
+                         entry.table))
     groups = list(dict.fromkeys((c.encoder, c.train) for c, _ in results))
     # One cell per method and group: the lowest seed's (cells are ordered seeds first).
     firsts = {group: {} for group in groups}

@@ -3,89 +3,155 @@ a method is compared with its baseline: :func:`compare_methods`."""
 
 from __future__ import annotations
 
-import math
 import statistics
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ..files import atomic_write_text
-from ..report import ERROR_VARIANCE, TABLE_METRICS, Table, change_percent, format_values
+from ..gates import GATES, constant_scores
+from ..report import ERROR_VARIANCE, TABLE_METRICS, Table, format_values
+from ..stats import PairedComparison, holm, paired_comparison
 from .collect import finished_results
 from .schema import Grid
 
-__all__ = ["Comparison", "compare_methods", "welch_p_value", "ablation_table", "grid_tables", "write_tables",
+__all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "grid_tables", "write_tables",
            "COMPARISON_NOTE"]
 
-# What the Δ% cells mean, for the tables' captions (it changes with compare_methods).
-COMPARISON_NOTE = ("Δ%: the treated row's change against the baseline (lower is better for MAE, AbsRel, RMSE; "
-                   "higher for δ); * : Welch's t-test over the seeds gives p < 0.05")
+ALPHA = 0.05
+# What the Δ cells mean, for the tables' captions (it changes with compare_methods).
+COMPARISON_NOTE = ("Δ: the treated row's mean paired difference from the baseline over the seeds both ran (a seed's "
+                   "runs share initialisation and data order), in % of the baseline's mean (δ columns: in "
+                   "percentage points), with its 95 % bootstrap interval; lower is better for MAE, AbsRel, RMSE "
+                   "and Var|e|, higher for δ. * : paired t-test p < 0.05 after Holm's adjustment over every Δ "
+                   "cell of the table")
 
 Runs = Mapping[int, Mapping[str, float]]  # {seed: metrics} of one method on one (encoder, train → test)
 
 
 @dataclass(frozen=True)
 class Comparison:
-    change: float  # the treated mean's change against the baseline mean, in %
-    significant: bool
+    """One Δ cell: the paired statistics and the table-wide Holm-adjusted p-value."""
+
+    stats: PairedComparison
+    p_holm: float | None = None
+
+    @property
+    def significant(self) -> bool:
+        return self.p_holm is not None and self.p_holm < ALPHA
+
+    @property
+    def change(self) -> float:
+        return self.stats.change()
 
     def __str__(self) -> str:
-        return f"{self.change:+.1f}%{'*' if self.significant else ''}"
+        c = self.stats
+        if c.n < 2:
+            return f"{c.change():+.1f}{c.unit} (n=1)"
+        if c.p_t is None:
+            return f"{c.change():+.1f}{c.unit} (no spread)"
+        return f"{c.change():+.1f}{c.unit} [{c.change(c.ci_low):+.1f}, {c.change(c.ci_high):+.1f}]" + \
+            ("*" if self.significant else "")
 
 
-def welch_p_value(a: Sequence[float], b: Sequence[float]) -> float:
-    """Welch's two-sided t-test p-value of two seed samples; NaN with fewer than two of either."""
-    if len(a) < 2 or len(b) < 2:
-        return math.nan
-    if statistics.stdev(a) == 0 and statistics.stdev(b) == 0:
-        return 0.0 if statistics.mean(a) != statistics.mean(b) else 1.0
-    from scipy.stats import ttest_ind
-
-    return float(ttest_ind(a, b, equal_var=False).pvalue)
+def compare_methods(treated: Mapping[int, float], baseline: Mapping[int, float], metric: str) -> Comparison:
+    """One Δ cell: ``treated`` against ``baseline`` on ``metric``, each ``{seed: value}``, paired by
+    seed (:func:`depth_recipes.stats.paired_comparison`). Every comparison in the grid's tables is
+    computed here; :func:`ablation_table` adds the Holm adjustment across its cells."""
+    return Comparison(paired_comparison(treated, baseline, metric=metric))
 
 
-def compare_methods(treated: Mapping[int, float], baseline: Mapping[int, float], metric: str,
-                    alpha: float = 0.05) -> Comparison:
-    """One Δ% cell: ``treated`` against ``baseline`` on ``metric``, each ``{seed: value}``.
-
-    Every comparison in the grid's tables is computed here (seeds kept, so a paired test can
-    take their place): the change of the means, marked where Welch's t-test gives p < ``alpha``.
-    """
-    a, b = list(treated.values()), list(baseline.values())
-    return Comparison(change_percent(statistics.mean(a), statistics.mean(b)), welch_p_value(a, b) < alpha)
+def _with_holm(cells: list[Comparison]) -> list[Comparison]:
+    adjusted = holm([c.stats.p_t for c in cells])
+    return [replace(c, p_holm=p) for c, p in zip(cells, adjusted, strict=True)]
 
 
 def ablation_table(rows: Mapping[str, Runs], comparisons: Sequence[tuple[str, str] | tuple[str, str, str]],
-                   metrics: Sequence[tuple[str, str, float]] = TABLE_METRICS) -> Table:
+                   metrics: Sequence[tuple[str, str, float]] = TABLE_METRICS,
+                   constant: Mapping[str, float] | None = None) -> tuple[Table, dict[str, list[Comparison]]]:
     """The paper's layout: a row per method, mean ± std over seeds (n: how many), and per
-    (treated, baseline[, label]) pair the treated row's change in %, right below the later of
-    the two rows."""
+    (treated, baseline[, label]) pair the treated row's paired Δ, right below the later of the
+    two rows; ``constant``'s scores (the constant prediction) as a last reference row. Returns the
+    table and its comparisons by label, Holm-adjusted across the whole table."""
     table = Table(["method", "n", *(h for _, h, _ in metrics)])
     order = list(rows)
     placed = [(max(order.index(c[0]), order.index(c[1])), c) for c in comparisons
               if rows.get(c[0]) and rows.get(c[1])]
+    cells: dict[str, list[Comparison]] = {}
+    for _, comparison in placed:
+        treated, base = comparison[:2]
+        label = comparison[2] if len(comparison) > 2 else f"{treated} vs {base}"
+        cells[label] = [compare_methods({s: r[k] for s, r in rows[treated].items()},
+                                        {s: r[k] for s, r in rows[base].items()}, k) for k, _, _ in metrics]
+    flat = _with_holm([c for row in cells.values() for c in row])
+    for label in cells:
+        cells[label], flat = flat[: len(metrics)], flat[len(metrics):]
     for index, (method, runs) in enumerate(rows.items()):
         table.add(method, len(runs), *(format_values([r[k] for r in runs.values()], s) for k, _, s in metrics))
         for _, comparison in (p for p in placed if p[0] == index):
-            treated, base = comparison[:2]
-            label = comparison[2] if len(comparison) > 2 else f"{treated} vs {base}"
-            table.add(f"{label}, Δ%", "", *(
-                compare_methods({s: r[k] for s, r in rows[treated].items()},
-                                {s: r[k] for s, r in rows[base].items()}, k) for k, _, _ in metrics))
-    return table
+            label = comparison[2] if len(comparison) > 2 else f"{comparison[0]} vs {comparison[1]}"
+            table.add(f"{label}, Δ", cells[label][0].stats.n, *map(str, cells[label]))
+    if constant is not None:
+        table.add("constant prediction (training median)", "",
+                  *(format_values([constant[k]], s) if k in constant else "" for k, _, s in metrics))
+    return table, cells
 
 
-def grid_tables(grid: Grid, out: Path) -> list[tuple[str, str, Table]]:
-    """(protocol, heading, table) per (train → test), intra-dataset tables first."""
+def summarize(label: str, comparisons: Sequence[Comparison], metrics: Sequence[tuple[str, str, float]]) -> str:
+    """One sentence on a comparison's AbsRel cell, saying how sure it is."""
+    index = [k for k, _, _ in metrics].index("abs_rel")
+    cell = comparisons[index]
+    c = cell.stats
+    if c.n < 2 or c.p_t is None:
+        return f"{label}: AbsRel {cell} from {c.n} pair(s): no interval, so no conclusion."
+    if cell.significant:
+        word = "lower" if c.mean_diff < 0 else "higher"
+        verdict = f"AbsRel is {word}, and the difference survives Holm's adjustment (p = {cell.p_holm:.3f})"
+    elif c.excludes_zero():
+        verdict = ("the interval excludes zero, but not after Holm's adjustment over the table "
+                   f"(p = {cell.p_holm:.2f}): suggestive, not shown")
+    else:
+        verdict = f"the interval includes zero (p = {cell.p_holm:.2f} after Holm): no difference shown at this power"
+    return f"{label}: AbsRel {cell} over {c.n} paired seeds; {verdict}."
+
+
+@dataclass(frozen=True)
+class GridTable:
+    """One (train → test) table of a grid, with what a reader needs beside it."""
+
+    protocol: str  # "intra" or "cross"
+    heading: str
+    table: Table
+    summary: list[str]  # one sentence per comparison, and the gates
+
+
+def _gates(rows: Mapping[str, Runs], baselines: Sequence[str], protocol: str, constant: Mapping[str, float]) -> str:
+    limit = GATES.get(protocol)
+    if limit is None or "abs_rel" not in constant:
+        return ""
+    parts = []
+    for label in baselines:
+        if rows.get(label):
+            ratio = statistics.mean(r["abs_rel"] for r in rows[label].values()) / constant["abs_rel"]
+            parts.append(f"{label} {ratio:.2f}× ({'passes' if ratio <= limit else 'FAILS'})")
+    return (f"Learning gate ({'intra-dataset' if protocol == 'intra' else 'zero-shot'}: the baseline's mean AbsRel "
+            f"≤ {limit}× the constant prediction's {constant['abs_rel']:.3f}): " + "; ".join(parts) + ".")
+
+
+def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTable]:
+    """One :class:`GridTable` per (train → test), intra-dataset tables first; ``constants``: add
+    the constant prediction's row and the learning gates (renders the test sets once)."""
     results = finished_results(grid, out)
     metrics = (*TABLE_METRICS, ERROR_VARIANCE) if grid.error_variance else TABLE_METRICS
     encoders = list(dict.fromkeys(c.encoder for c in grid.cells))
     trains = list(dict.fromkeys(c.train for c in grid.cells))
     tables = []
     for train in trains:
+        reference = constant_scores(next(c for c in grid.cells if c.train == train).recipe().config) \
+            if constants and results else {}
         for test in grid.test:
             rows: dict[str, dict[int, dict]] = {}
-            comparisons = []
+            comparisons, baselines = [], []
             protocol = ""
             for encoder in encoders:
                 prefix = f"{encoder} " if len(encoders) > 1 else ""
@@ -96,11 +162,19 @@ def grid_tables(grid: Grid, out: Path) -> list[tuple[str, str, Table]]:
                         rows[prefix + method.label] = runs
                         protocol = next(iter(runs.values())).get("protocol", protocol)
                 comparisons += [(prefix + grid.method(t).label, prefix + grid.method(b).label,
-                                 f"{grid.method(t).label} vs {grid.method(b).label}") for t, b in grid.comparisons]
+                                 f"{prefix}{grid.method(t).label} vs {grid.method(b).label}")
+                                for t, b in grid.comparisons]
+                baselines.append(prefix + grid.methods[0].label)
             if rows:
-                kind = "intra-dataset" if protocol == "intra" else "zero-shot cross-dataset: median scaling, 10 m cap"
-                tables.append((protocol, f"{train} → {test} ({kind})", ablation_table(rows, comparisons, metrics)))
-    return sorted(tables, key=lambda t: t[0] != "intra")
+                kind = "intra-dataset: no scaling" if protocol == "intra" else \
+                    "zero-shot cross-dataset: median scaling, 10 m cap"
+                constant = reference.get(test)
+                table, cells = ablation_table(rows, comparisons, metrics, constant)
+                summary = [summarize(label, row, metrics) for label, row in cells.items()]
+                if constant is not None:
+                    summary.append(_gates(rows, baselines, protocol, constant))
+                tables.append(GridTable(protocol, f"{train} → {test} ({kind})", table, [s for s in summary if s]))
+    return sorted(tables, key=lambda t: t.protocol != "intra")
 
 
 def write_tables(grid: Grid, out: Path) -> Path:
@@ -114,9 +188,9 @@ def write_tables(grid: Grid, out: Path) -> Path:
               f"the seeds (n: how many); δ in %. {COMPARISON_NOTE}.", ""]
     sections = {"intra": "## Intra-dataset", "cross": "## Zero-shot cross-dataset"}
     current = None
-    for protocol, heading, table in grid_tables(grid, out):
-        if sections.get(protocol, protocol) != current:
-            current = sections.get(protocol, protocol)
+    for entry in grid_tables(grid, out):
+        if sections.get(entry.protocol, entry.protocol) != current:
+            current = sections.get(entry.protocol, entry.protocol)
             lines += [current, ""]
-        lines += [f"### {heading}", "", table.to_markdown(), ""]
+        lines += [f"### {entry.heading}", "", entry.table.to_markdown(), "", *(f"* {s}" for s in entry.summary), ""]
     return atomic_write_text(out / "tables.md", "\n".join(lines))
