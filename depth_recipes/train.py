@@ -20,6 +20,7 @@ from .training import (
     create_test_dataset,
     create_train_dataset,
     load_weights,
+    median_depth,
     resolve_device,
     run_weights,
     seed_everything,
@@ -28,7 +29,7 @@ from .training import Trainer as _Trainer
 from .training.trainer import Evaluate
 
 __all__ = ["Stage", "Trainer", "RunFolder", "build_model", "load_weights", "run_weights", "create_train_dataset",
-           "create_test_dataset", "resolve_device", "seed_everything", "EpochOrder", "collate"]
+           "create_test_dataset", "median_depth", "resolve_device", "seed_everything", "EpochOrder", "collate"]
 
 
 class Trainer(_Trainer):
