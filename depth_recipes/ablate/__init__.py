@@ -10,7 +10,7 @@ into ``results.csv``, ``tables.md`` and ``report.html``.
 =============  =============================================================================
 ``schema``     the grid file's structured configs, ``parse_grid``, ``load_grid``
 ``backends``   ``run_cell_process`` and the local (thread pool) and Ray backends over it
-``cell``       the cell process's entry point
+``cell``       the cell process's entry point (not imported here: ``python -m`` runs it)
 ``status``     ``status.json`` and ``grid.yaml``
 ``collect``    the finished cells and ``results.csv``
 ``tables``     ``tables.md``; :func:`compare_methods` computes every Δ% cell

@@ -23,12 +23,13 @@ import torch
 
 from ..recipes.config import ConfigError
 from ..training.run_folder import RunFolder
-from .cell import PARENT_PID_VARIABLE
 from .schema import Cell
 
-__all__ = ["CellOutcome", "CellCommand", "cell_spec", "cell_command", "run_cell_process", "cell_outcome",
-           "LocalBackend", "RayBackend", "Backend"]
+__all__ = ["PARENT_PID_VARIABLE", "CellOutcome", "CellCommand", "cell_spec", "cell_command", "run_cell_process",
+           "cell_outcome", "LocalBackend", "RayBackend", "Backend"]
 
+# The cell process's parent: it exits at once if that is not its parent any more (it died first).
+PARENT_PID_VARIABLE = "DEPTH_RECIPES_PARENT_PID"
 # The command line of a cell process from its spec; tests stub it to schedule without training.
 CellCommand = Callable[[Mapping[str, Any]], Sequence[str]]
 Report = Callable[["CellOutcome"], None]

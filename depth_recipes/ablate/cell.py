@@ -19,10 +19,9 @@ from pathlib import Path
 import torch
 
 from ..recipes import create_recipe
+from .backends import PARENT_PID_VARIABLE
 
-__all__ = ["PARENT_PID_VARIABLE", "main"]
-
-PARENT_PID_VARIABLE = "DEPTH_RECIPES_PARENT_PID"
+__all__ = ["main"]
 
 
 def _die_with_parent() -> None:
