@@ -15,6 +15,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from reptile_opt import NonFiniteError
+
 from .ablate import collect, load_grid, run_grid
 from .data.io import DatasetFileError
 from .demo import DemoError, run_demo
@@ -232,7 +234,10 @@ def _message(error: BaseException) -> str:
     if isinstance(error, OSError) and error.strerror:  # str() would lead with "[Errno 28]"
         where = f": {error.filename}" if error.filename else ""
         return f"{error.strerror}{where}"
-    return str(error).splitlines()[0] if str(error) else type(error).__name__
+    message = str(error).splitlines()[0] if str(error) else type(error).__name__
+    if isinstance(error, NonFiniteError):  # the library's message names its own arguments, not the config's
+        message += "; lower meta.inner_lr or meta.meta_lr, or set on_nonfinite=skip"
+    return message
 
 
 def _log_to_stderr() -> None:

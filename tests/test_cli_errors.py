@@ -89,6 +89,9 @@ CASES = [
      "lower meta.batch_size or raise data.train_limit"),
     ("unknown encoder", ["run", "supervised", "--out", "{tmp}/run", *T, "model.encoder=resnet_fifty"], None,
      "Unknown encoder 'resnet_fifty'"),
+    ("encoder that cannot take the size", ["run", "supervised", "--out", "{tmp}/run", *T,
+                                           "model.encoder=vit_tiny_patch16_224"], None,
+     "model.encoder=vit_tiny_patch16_224 cannot take data.size=[32, 32]"),
     # grids
     ("grid id escaping --out", ["ablate", "{tmp}/grid.yaml", "--out", "{tmp}/out"],
      _grid(base=GRID.replace("[supervised]", "[{name: supervised, id: ../../escape}]")), "invalid id '../../escape'"),

@@ -78,6 +78,14 @@ def test_non_finite_values_are_written_as_null(tmp_path):
     assert folder.metrics.read_text() == '{"loss": null, "x": [null, 1.0]}\n'
 
 
+def test_a_diverged_meta_stage_is_one_line_and_keeps_its_rows(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "meta_only", "--out", str(out), *ARGS, "meta.inner_lr=1e30"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("depth-recipes run: error: ReptileOptimizer: non-finite") and "lower meta.inner_lr" in line
+    assert RunFolder(out).config.is_file()  # the folder stays: its rows show where it diverged
+
+
 def test_evaluation_refuses_non_finite_predictions():
     config = create_recipe("supervised", overrides=SMALL).config
     model = build_model(config, init_depth=2.0)

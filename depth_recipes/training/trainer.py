@@ -107,12 +107,12 @@ class Trainer:
         self.run.check(self.config)
         if self.rank != 0:
             return self._fit()
-        created = not self.run.path.exists()
+        created, self._claimed = not self.run.path.exists(), False
         try:
             with self.run.lock():
                 return self._fit()
         except BaseException:
-            if created and self.run.path.is_dir() and not self.run.started:  # a refused start claims nothing
+            if created and not self._claimed and self.run.path.is_dir():  # a refused start claims nothing
                 shutil.rmtree(self.run.path, ignore_errors=True)
             raise
 
@@ -153,6 +153,7 @@ class Trainer:
         self._dry_run(model)
         if self.rank == 0:
             self.run.write_config(self.config)
+        self._claimed = True
         position = _position(0)
         if checkpoint is not None:
             model.load_state_dict(checkpoint["model"])
@@ -165,9 +166,13 @@ class Trainer:
         elif self.run.metrics.exists() and self.rank == 0:
             self.run.metrics.unlink()  # rows of a run killed before its first checkpoint
         self.logger = MetricsLogger(self.run, rank=self.rank)
-        for index in range(position["stage"], len(self.stages)):
-            resumed = checkpoint if checkpoint is not None and position["stage"] == index else None
-            self._run_stage(index, model, train_data, position if resumed else _position(index), resumed)
+        try:
+            for index in range(position["stage"], len(self.stages)):
+                resumed = checkpoint if checkpoint is not None and position["stage"] == index else None
+                self._run_stage(index, model, train_data, position if resumed else _position(index), resumed)
+        except FloatingPointError:  # diverged: its rows (NaN as null) stay for a look; a resume drops them
+            self.logger.flush()
+            raise
         self._save_checkpoint(model, _position(len(self.stages)))
         if self.rank == 0:  # the ranks hold the same weights: one evaluates and writes
             results = self.evaluate(model, self.config, progress=self.progress)
