@@ -245,3 +245,27 @@ def test_ablate_prints_its_tables(tmp_path, capsys, monkeypatch):
                     "test: [synthetic/va]\nseeds: [0]\n")
     assert main(["ablate", str(grid), "--out", str(tmp_path / "out")]) == 0
     assert capsys.readouterr().out.endswith("# the tables\n")
+
+
+def test_an_edited_grid_keeps_the_previous_outputs(tmp_path):
+    import sys
+
+    from depth_recipes.ablate import parse_grid, run_grid
+
+    def grid(lr):
+        return parse_grid({"methods": [{"name": "supervised", "overrides": {"train.lr": lr}}],
+                           "encoders": ["test_resnet"], "train": ["synthetic/replica"], "test": ["synthetic/va"],
+                           "seeds": [0], "overrides": {"data.size": [32, 32], "device": "cpu"}})
+
+    def failing(spec):
+        return [sys.executable, "-c", "raise SystemExit(1)"]
+
+    quiet = {"log": lambda _: None, "report_html": False, "command": failing}
+    run_grid(grid(1e-3), tmp_path, **quiet)
+    tables = (tmp_path / "tables.md").read_text()
+    run_grid(grid(1e-3), tmp_path, **quiet)  # the same grid: nothing moved
+    assert not (tmp_path / "previous").exists()
+    run_grid(grid(1e-4), tmp_path, **quiet)
+    kept = tmp_path / "previous" / "1"
+    assert (kept / "tables.md").read_text() == tables
+    assert "0.001" in (kept / "grid.yaml").read_text() and "0.0001" in (tmp_path / "grid.yaml").read_text()

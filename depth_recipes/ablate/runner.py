@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
+
 from ..recipes.config import ConfigError
 from .backends import CellCommand, CellOutcome, LocalBackend, RayBackend, cell_command
-from .collect import cell_folder, holds_cell, write_results_csv
+from .collect import cell_finished, cell_folder, holds_cell, write_results_csv
 from .report import write_report
 from .schema import Grid
 from .status import write_grid_copy, write_status
@@ -45,6 +48,30 @@ def collect(grid: Grid, out: str | os.PathLike, *, report_html: bool = True) -> 
     return paths
 
 
+OUTPUTS = ("results.csv", "tables.md", "report.html", "grid.yaml")
+
+
+def keep_previous_outputs(grid: Grid, out: Path) -> Path | None:
+    """Move the outputs of the grid last run in ``out`` to ``out/previous/N`` if ``grid`` differs
+    from it (an edited grid would otherwise rewrite them from fewer cells); the folder, or None."""
+    saved = out / "grid.yaml"
+    if not saved.is_file():
+        return None
+    try:
+        previous = yaml.safe_load(saved.read_text())
+    except yaml.YAMLError:
+        previous = None
+    if previous == json.loads(json.dumps(dict(grid.source), default=str)) or previous == dict(grid.source):
+        return None
+    number = 1 + max((int(p.name) for p in (out / "previous").glob("*") if p.name.isdigit()), default=0)
+    kept = out / "previous" / str(number)
+    kept.mkdir(parents=True)
+    for name in OUTPUTS:
+        if (out / name).is_file():
+            os.replace(out / name, kept / name)
+    return kept
+
+
 def run_grid(grid: Grid, out: str | os.PathLike, *, workers: int = 1, backend: str = "local",
              ray_address: str | None = None, threads: int | None = None, gpus_per_cell: float = 0.0,
              log: Callable[[str], None] | None = None, report_html: bool = True, outputs: bool = True,
@@ -64,8 +91,12 @@ def run_grid(grid: Grid, out: str | os.PathLike, *, workers: int = 1, backend: s
     say = log or logger.info
     out = Path(out)
     (out / "cells").mkdir(parents=True, exist_ok=True)
+    kept = keep_previous_outputs(grid, out) if outputs else None
+    if kept is not None:
+        say(f"ablate {grid.name}: the grid differs from the one last run here; its outputs and grid.yaml are kept "
+            f"in {kept} (`depth-recipes ablate {kept / 'grid.yaml'} --out {out} --collect` rebuilds them here)")
     write_grid_copy(grid, out)
-    finished = [c for c in grid.cells if cell_folder(out, c).finished]
+    finished = [c for c in grid.cells if cell_finished(out, c)]
     done = [c for c in finished if holds_cell(c, out)]
     todo = [c for c in grid.cells if c not in finished]
     outcomes = [CellOutcome(c.name, "skipped", log=str(cell_folder(out, c).path / "log.txt")) for c in done]
