@@ -450,7 +450,35 @@ def test_table_comparisons_are_paired_by_seed_and_holm_adjusted():
                                   constant={"abs_rel": 0.8, "rmse": 2.0})
     abs_rel, rmse = cells["meta vs dsl"]
     assert abs_rel.stats.n == 5 and abs_rel.stats.ci_high < 0 and abs_rel.significant
-    assert abs_rel.p_holm == pytest.approx(min(1.0, 2 * abs_rel.stats.p_t))  # the smaller of two p-values
+    assert abs_rel.p_holm == pytest.approx(abs_rel.stats.p_t)  # RMSE has no p-value: a family of one
     assert rmse.stats.p_t is None and "(no spread)" in str(rmse) and not rmse.significant  # every seed +0.1
     assert str(abs_rel).startswith("-1.") and str(abs_rel).endswith("*")
     assert table.rows[-1][0] == "constant prediction (training median)" and table.rows[-1][2] == "0.800"
+
+
+@pytest.mark.slow
+def test_an_archived_grid_counts_as_finished_and_rebuilds_its_tables(ran, tmp_path):
+    """The small files of finished cells (no weights) are enough: another machine rebuilds the
+    tables from them and reruns nothing."""
+    from depth_recipes.ablate.collect import ARCHIVED_FILES
+
+    out, grid = ran[0], ran[1]
+    archive = tmp_path / "archive"
+    for cell in grid.cells:
+        source = out / "cells" / cell.name
+        if (source / "model.safetensors").is_file():
+            (archive / "cells" / cell.name).mkdir(parents=True)
+            for name in ARCHIVED_FILES:
+                shutil.copy2(source / name, archive / "cells" / cell.name / name)
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("an archived cell was run again")
+
+    result = run_grid(parse_grid(tiny_grid()), archive, command=no_training, report_html=True)  # no failing cell
+    assert [o.status for o in result.outcomes] == ["skipped"] * 4
+
+    def tables(folder):
+        return [line for line in (folder / "tables.md").read_text().splitlines() if "cells finished" not in line]
+
+    assert tables(archive) == tables(out)
+    assert "Training loss" in (archive / "report.html").read_text()  # curves from metrics.jsonl, no panels

@@ -13,8 +13,12 @@ from ..recipes.config import config_to_yaml, load_config
 from ..training.run_folder import RunFolder
 from .schema import Cell, Grid
 
-__all__ = ["RESULT_COLUMNS", "METRIC_COLUMNS", "EXTRA_COLUMNS", "cell_folder", "holds_cell", "finished_results",
-           "write_results_csv"]
+__all__ = ["RESULT_COLUMNS", "METRIC_COLUMNS", "EXTRA_COLUMNS", "cell_folder", "cell_finished", "holds_cell",
+           "finished_results", "write_results_csv", "ARCHIVED_FILES"]
+
+# What a finished cell keeps when its grid is archived (committed to a repository, moved to another
+# machine): enough to count it as finished and rebuild the tables and curves, without its weights.
+ARCHIVED_FILES = ("config.yaml", "results.json", "metrics.jsonl")
 
 RESULT_COLUMNS = ("recipe", "encoder", "train", "test", "seed")
 METRIC_COLUMNS = ("mae", "abs_rel", "rmse", "delta1", "delta2", "delta3", "sq_rel", "rmse_log", "error_var",
@@ -24,6 +28,16 @@ EXTRA_COLUMNS = ("protocol", "method", "label", "cell")
 
 def cell_folder(grid_out: Path, cell: Cell) -> RunFolder:
     return RunFolder(grid_out / "cells" / cell.name)
+
+
+def cell_finished(out: Path, cell: Cell) -> bool:
+    """A finished run folder, or an archived one: its :data:`ARCHIVED_FILES` and no checkpoint left
+    (an archive keeps no weights; an interrupted run always has a checkpoint.pt or no results)."""
+    folder = cell_folder(out, cell)
+    if folder.finished:
+        return True
+    return all((folder.path / name).is_file() for name in ARCHIVED_FILES) and not folder.checkpoint.exists() \
+        and not folder.weights.exists()
 
 
 def holds_cell(cell: Cell, out: Path) -> bool:
@@ -52,9 +66,8 @@ def finished_results(grid: Grid, out: Path) -> list[tuple[Cell, dict[str, dict]]
     """(cell, results.json) of every finished cell trained with its config, in the grid's order."""
     found = []
     for cell in grid.cells:
-        folder = cell_folder(out, cell)
-        if folder.finished and holds_cell(cell, out):
-            found.append((cell, folder.read_results()))
+        if cell_finished(out, cell) and holds_cell(cell, out):
+            found.append((cell, cell_folder(out, cell).read_results()))
     return found
 
 

@@ -77,8 +77,12 @@ def write_report(grid: Grid, out: Path) -> Path:
                                  meta_curves_figure(meta_curves, ("loss_first", "loss_last"))))
     if grid.panels >= 1:
         for (encoder, train), cells in firsts.items():
-            test = next((t for t in grid.test if t != train), grid.test[0])  # a zero-shot set where there is one
-            figure, shown = depth_panels(cells, out, test, grid.panels)
-            sections.append((f"Depth on {test}: {encoder} trained on {train}",
-                             f"one seed per method (the lowest); predictions {shown}", figure))
+            cells = {label: c for label, c in cells.items() if cell_folder(out, c).weights.is_file()}
+            if not cells:  # an archived grid keeps no weights
+                continue
+            for test in grid.test:
+                figure, shown = depth_panels(cells, out, test, grid.panels)
+                sections.append((f"Depth on {test}: {encoder} trained on {train}",
+                                 f"one seed per method (the lowest); predictions {shown}; depth and |error| in "
+                                 "metres", figure))
     return write_html_report(out / "report.html", f"Ablation: {grid.name}", sections)
