@@ -269,3 +269,9 @@ def test_an_edited_grid_keeps_the_previous_outputs(tmp_path):
     kept = tmp_path / "previous" / "1"
     assert (kept / "tables.md").read_text() == tables
     assert "0.001" in (kept / "grid.yaml").read_text() and "0.0001" in (tmp_path / "grid.yaml").read_text()
+
+
+def test_export_pointcloud_into_a_missing_folder(finished, tmp_path, capsys):
+    out = tmp_path / "missing" / "cloud.ply"
+    assert main(["export-pointcloud", str(finished[0].path), "--data", "synthetic/va", "--out", str(out)]) == 0
+    assert out.is_file() and "points to" in capsys.readouterr().out
