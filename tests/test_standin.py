@@ -196,8 +196,9 @@ def test_the_accuracy_per_factor():
     assert flipped == {"accuracy": 0.0, "shape_accuracy": 1.0, "texture_accuracy": 1.0, "colour_accuracy": 0.0}
 
 
+@pytest.mark.slow
 def test_a_short_pretraining_learns_the_colour_classes(tmp_path):
-    # The cheapest factor to learn: a model that trains at all gets it from ~50 % to near 100 %.
+    # The cheapest factor to learn: a model that trains at all lifts it well above chance in 40 steps.
     report = pretrain_standin(StandinSettings("convnext_atto", size=32, steps=40, batch_size=32, heldout=256),
                               tmp_path / "w.safetensors")
     assert report["colour_accuracy"] > 0.65  # chance: 0.5 ± 0.03 over 256 images
