@@ -33,6 +33,14 @@ docs: $(DOCS_STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/depth-recipes demo
 
+# Look at a report the way a reader opens it: REPORT=runs/demo/report.html make screenshot writes
+# report.png beside it (headless Chromium from Debian: apt-get install chromium).
+REPORT ?= runs/demo/report.html
+screenshot:
+	chromium --headless --no-sandbox --disable-gpu --disable-quic --no-first-run --disable-background-networking \
+		--disable-component-update --disable-sync --user-data-dir=$$(mktemp -d) --hide-scrollbars \
+		--window-size=1280,3000 --screenshot=$(abspath $(basename $(REPORT))).png file://$(abspath $(REPORT))
+
 bench: $(STAMP)
 	$(PY) benchmarks/bench_meta_step.py
 	$(PY) benchmarks/bench_recipes.py
