@@ -409,6 +409,7 @@ def _save_atomic(state_dict: dict[str, Tensor], out: Path, report: dict) -> None
     try:
         save_file({k: v.detach().contiguous() for k, v in state_dict.items()}, tmp,
                   metadata={"format": "pt", "standin": json.dumps(report)})
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide a shared cache from other users
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):

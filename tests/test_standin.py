@@ -172,6 +172,8 @@ def test_the_report(tmp_path):
     for key in ("accuracy", "shape_accuracy", "texture_accuracy", "colour_accuracy"):
         assert 0 <= report[key] <= 1 and report[key] * TINY["heldout"] == round(report[key] * TINY["heldout"])
     assert report["seconds"] >= report["train_seconds"] > 0 and report["threads"] == torch.get_num_threads()
+    assert report["cpu_seconds"] > 0
+    assert (tmp_path / "w.safetensors").stat().st_mode & 0o777 == 0o644  # readable in a shared cache
 
 
 class _Oracle(torch.nn.Module):
