@@ -117,6 +117,7 @@ class MAML:
                                         materialize_grads=True)
             # Per tensor: torch._foreach_add is faster here but its backward keeps every g alive.
             fast = [p.add(g, alpha=-self.inner_lr) for p, g in zip(fast, grads, strict=True)]
+            del loss, grads  # the graph keeps what it needs; the rest is free before the next pass
         return self._loss(dict(zip(names, fast, strict=True)), xq, yq)
 
     def params(self) -> dict[str, Tensor]:
