@@ -376,7 +376,7 @@ def test_cli_ablate_exit_status_and_collect(ran, tmp_path, capsys):
     (out / "tables.md").unlink()
     assert main(["ablate", str(grid_file), "--out", str(out), "--collect"]) == 0
     assert (out / "tables.md").is_file()
-    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(tiny_grid(recipes=["nope"])))
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(tiny_grid(methods=["nope"])))
     assert main(["ablate", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "x")]) == 2
     assert "unknown recipe 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()  # nothing ran
@@ -403,7 +403,7 @@ def test_sigkill_of_the_driver_loses_no_finished_work(tmp_path):
     command = [sys.executable, "-m", "depth_recipes", "ablate", str(grid_file), "--out", str(out), "--workers", "1"]
     first, second = (out / "cells" / f"{r}__resnet18__synthetic-replica__seed0" for r in ("supervised", "meta_init"))
     driver = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 900  # a guard against a hang, not a timing: shared CPUs are slow
     while not (second / "checkpoint.pt").is_file():
         assert driver.poll() is None and time.monotonic() < deadline, "the driver ended before the kill"
         time.sleep(0.05)
@@ -429,7 +429,7 @@ def test_ray_backend(tmp_path, monkeypatch):
     """The same tiny grid as Ray tasks on a local instance started by the driver."""
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
-    grid = parse_grid(tiny_grid(recipes=["supervised", "meta_init"], seeds=[0], test=["synthetic/va"]))
+    grid = parse_grid(tiny_grid(methods=["supervised", "meta_init"], seeds=[0], test=["synthetic/va"]))
     lines: list[str] = []
     result = run_grid(grid, tmp_path, backend="ray", threads=1, log=lines.append, report_html=False)
     assert result.exit_status == 0 and [o.status for o in result.outcomes] == ["finished"] * 2
