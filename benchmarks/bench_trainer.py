@@ -74,10 +74,14 @@ class StepStamps:
             self.wall.append(time.perf_counter())
             self.cpu.append(time.thread_time())
 
-    def rates(self) -> tuple[float, float]:
-        """Image-steps per second (thread CPU, wall) from the first step's end to the last's."""
+    def rates(self) -> tuple[float, float, float]:
+        """Image-steps per second from the first step's end to the last's (thread CPU, wall), and
+        from the median step-to-step interval (thread CPU: robust to bursts of load on the machine,
+        blind to costs that come once in a while, such as checkpoints)."""
         steps = len(self.cpu) - 1
-        return steps * BATCH / (self.cpu[-1] - self.cpu[0]), steps * BATCH / (self.wall[-1] - self.wall[0])
+        median = statistics.median(b - a for a, b in zip(self.cpu, self.cpu[1:], strict=False))
+        return (steps * BATCH / (self.cpu[-1] - self.cpu[0]), steps * BATCH / (self.wall[-1] - self.wall[0]),
+                BATCH / median)
 
 
 def overrides(args: argparse.Namespace, stage: str) -> dict:
@@ -164,7 +168,8 @@ def quartile_cell(values: list[float]) -> str:
 
 
 def throughput(args, stages: list[str], root: Path) -> None:
-    variants = [(stage, kind) for stage in stages for kind in ("trainer", "bare", "checkpoint_every=4")]
+    kinds = ("trainer", "bare", "checkpoint_every=4") if args.checkpoints else ("trainer", "bare")
+    variants = [(stage, kind) for stage in stages for kind in kinds]
     rates = {v: [] for v in variants}
     checks = {}
     for stage in stages:  # warm-up: the process's first runs pay for allocator growth and kernel set-up
@@ -183,21 +188,19 @@ def throughput(args, stages: list[str], root: Path) -> None:
                 stamps = trainer_run(args, stage, out, checkpoint_every=4)
             rates[(stage, kind)].append(stamps.rates())
             log(f"round {r + 1}: {stage}, {kind}: {stamps.rates()[0]:.1f} image-steps/s (thread CPU)")
-    print("| stage | variant | image-steps/s, thread CPU (median) | wall (median) | "
-          "/ bare loop, per round: thread CPU median (quartiles) | wall |")
+    print("| stage | variant | image-steps/s: thread CPU, wall, median step (medians over runs) | "
+          "/ bare loop, per round, median (quartiles): thread CPU | wall | median step |")
     print("|---|---|---|---|---|---|")
     for stage, kind in variants:
-        cpu = [c for c, _ in rates[(stage, kind)]]
-        wall = [w for _, w in rates[(stage, kind)]]
-        bare = rates[(stage, "bare")]
-        ratio = "" if kind == "bare" else quartile_cell([c / b[0] for c, b in zip(cpu, bare, strict=True)])
-        ratio_wall = "" if kind == "bare" else quartile_cell([w / b[1] for w, b in zip(wall, bare, strict=True)])
-        print(f"| {stage} | {kind} | {statistics.median(cpu):.2f} | {statistics.median(wall):.2f} | {ratio} | "
-              f"{ratio_wall} |")
+        runs, bare = rates[(stage, kind)], rates[(stage, "bare")]
+        medians = " / ".join(f"{statistics.median(r[i] for r in runs):.2f}" for i in range(3))
+        ratios = ["" if kind == "bare" else quartile_cell([r[i] / b[i] for r, b in zip(runs, bare, strict=True)])
+                  for i in range(3)]
+        print(f"| {stage} | {kind} | {medians} | " + " | ".join(ratios) + " |")
     print()
-    for stage in stages:
-        per_step = {k: [1 / c * BATCH for c, _ in rates[(stage, k)]] for k in ("trainer", "checkpoint_every=4")}
-        per_step_wall = {k: [1 / w * BATCH for _, w in rates[(stage, k)]] for k in ("trainer", "checkpoint_every=4")}
+    for stage in stages if args.checkpoints else ():
+        per_step = {k: [BATCH / r[0] for r in rates[(stage, k)]] for k in ("trainer", "checkpoint_every=4")}
+        per_step_wall = {k: [BATCH / r[1] for r in rates[(stage, k)]] for k in ("trainer", "checkpoint_every=4")}
         # checkpoints inside the timed window: after steps 4, 8, ..., the last one's excluded
         inside = (args.steps - 1) // 4
         cost = [(a - b) * (args.steps - 1) / inside
@@ -228,7 +231,7 @@ def evaluation(args, root: Path) -> None:
             times[n].append((time.thread_time() - start_cpu, time.perf_counter() - start_wall))
     per_cpu = [(b[0] - a[0]) / args.eval_images for a, b in zip(times[sizes[0]], times[sizes[1]], strict=True)]
     per_wall = [(b[1] - a[1]) / args.eval_images for a, b in zip(times[sizes[0]], times[sizes[1]], strict=True)]
-    print(f"* Evaluation ({TEST} at its native size, through `depth-recipes eval`): "
+    print(f"* Evaluation ({TEST}, rendered at the run's data.size, {args.size}², through `depth-recipes eval`): "
           f"{statistics.median(per_cpu) * 1e3:.1f} ms of thread CPU, {statistics.median(per_wall) * 1e3:.1f} ms "
           f"wall per test image (the difference between {sizes[1]} and {sizes[0]} images, medians of "
           f"{args.rounds} paired rounds); the fixed cost of one `eval` ({sizes[0]} images, model loading "
@@ -249,6 +252,8 @@ def main() -> None:
     parser.add_argument("--inner-steps", type=int, default=4, help="L of the meta stage")
     parser.add_argument("--eval-images", type=int, default=32)
     parser.add_argument("--only", default="supervised,meta,eval")
+    parser.add_argument("--no-checkpoints", dest="checkpoints", action="store_false",
+                        help="leave out the checkpoint_every=4 runs")
     args = parser.parse_args()
     if args.steps % args.epochs or args.steps % args.inner_steps:
         parser.error("--steps must be a multiple of --epochs and of --inner-steps")
