@@ -25,7 +25,7 @@ from .protocols import evaluate_all, predict
 from .recipes import create_recipe, list_recipes, recipe_description
 from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
 from .report import metrics_table
-from .standin import add_pretrain_encoder_parser, run_pretrain_encoder
+from .standin import StandinError, add_pretrain_encoder_parser, run_pretrain_encoder
 from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights
 from .training.run_folder import WeightsFileError
 
@@ -34,7 +34,8 @@ __all__ = ["main", "EXPECTED_ERRORS"]
 # Errors of the user's input or of the machine, answered in one line: OSError (a weights file or
 # dataset root not found, an --out that is a file or read-only, a full disk) and
 # FloatingPointError (a diverged run: NonFiniteError, DivergedError, non-finite predictions).
-EXPECTED_ERRORS = (ConfigError, DatasetFileError, WeightsFileError, DemoError, OSError, FloatingPointError)
+EXPECTED_ERRORS = (ConfigError, DatasetFileError, WeightsFileError, DemoError, StandinError, OSError,
+                   FloatingPointError)
 
 EPILOG_OVERRIDES = ("overrides are dotted key=value pairs, values parsed as YAML, e.g. "
                     "model.encoder=resnet18 data.size=[64,64] data.test=[synthetic/va,synthetic/nyu]; "

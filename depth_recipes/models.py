@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .standin import resolve_pretrained_path
+
 __all__ = ["DepthNet", "disp_to_depth", "depth_to_disp", "DECODER_CHANNELS"]
 
 DECODER_CHANNELS = (256, 128, 64, 32, 16)
@@ -85,7 +87,9 @@ class DepthNet(nn.Module):
             convnext_atto … convnext_large, and others).
         pretrained: load timm's pretrained weights (needs the model hub; our machines have none).
         pretrained_path: a local weights file (a state_dict saved by ``torch.save`` or a
-            ``.safetensors`` file of the full timm model) loaded into the encoder through timm.
+            ``.safetensors`` file of the full timm model) loaded into the encoder through timm;
+            ``"standin"``: the locally made ImageNet stand-in for ``encoder``
+            (:mod:`depth_recipes.standin`, made and cached on first use).
         min_depth, max_depth: the output range, in metres.
         init_depth: the depth (metres) the untrained network predicts everywhere: the head's
             bias is set so that sigmoid(bias) maps to it (its weights keep their random init).
@@ -114,6 +118,7 @@ class DepthNet(nn.Module):
             close = difflib.get_close_matches(encoder, timm.list_models(), n=5)
             raise ValueError(f"Unknown encoder {encoder!r}; close timm names: {close} "
                              "(timm.list_models() lists all)")
+        pretrained_path = resolve_pretrained_path(pretrained_path, encoder)  # "standin": the cached stand-in
         kwargs = {} if layer_scale_init is None else {"ls_init_value": layer_scale_init}
         if pretrained_path is not None:
             path = Path(pretrained_path)

@@ -505,15 +505,11 @@ def add_pretrain_encoder_parser(commands: argparse._SubParsersAction) -> None:
 
 
 def run_pretrain_encoder(args: argparse.Namespace) -> None:
-    """``depth-recipes pretrain-encoder``: progress and the accuracy on stderr, the path on stdout."""
-    from .recipes.config import ConfigError  # what the command line answers in one line
-
+    """``depth-recipes pretrain-encoder``: progress and the accuracy on stderr, the path on stdout
+    (a :class:`StandinError` is answered in one line by the command line)."""
     settings = {k: getattr(args, k) for k in ("size", "steps", "seed") if getattr(args, k) is not None}
-    try:
-        path = make_standin(args.encoder, out=args.out, **settings)
-        report = read_standin_report(path)
-    except StandinError as error:
-        raise ConfigError(str(error)) from error
+    path = make_standin(args.encoder, out=args.out, **settings)
+    report = read_standin_report(path)
     print(f"{path.name}: held-out accuracy {report['accuracy']:.3f} (chance {report['chance']:.3f})",
           file=sys.stderr)
     print(path)

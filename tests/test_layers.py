@@ -13,7 +13,7 @@ LAYERS = [
     ("recipes", ["recipes"]),
     ("training", ["training"]),
     ("evaluation", ["protocols"]),
-    ("users", ["report", "ablate", "demo", "train", "nerf", "gates", "standin"]),
+    ("users", ["report", "ablate", "demo", "train", "nerf", "gates"]),
     ("cli", ["cli", "__main__"]),
 ]
 # The one call upward: ``Recipe.run`` trains the recipe (``depth_recipes.train`` on top of both
@@ -22,7 +22,7 @@ ALLOWED = {("recipes", "train")}
 
 
 # The parts below every layer: they import none of the layers.
-PARTS = ["data", "models", "losses", "metrics", "geometry", "files", "stats"]
+PARTS = ["data", "models", "losses", "metrics", "geometry", "files", "stats", "standin"]
 
 
 def module_name(path: Path) -> str:
