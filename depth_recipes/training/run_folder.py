@@ -160,7 +160,10 @@ class RunFolder:
             self._refuse(saved, config, where)
 
     def write_config(self, config: RecipeConfig) -> None:
-        atomic_write_text(self.config, config_to_yaml(config))
+        """Write config.yaml unless it holds ``config`` already (a failed start's is replaced)."""
+        text = config_to_yaml(config)
+        if not self.config.is_file() or self.config.read_text() != text:
+            atomic_write_text(self.config, text)
 
     # ---- the lock -----------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -251,16 +254,15 @@ class RunFolder:
 
     def write_weights(self, model: nn.Module, config: RecipeConfig | None = None) -> None:
         weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        metadata = {"digest": state_digest(weights)}
-        if config is not None:
-            metadata["config"] = config_to_yaml(config)
-        atomic_write_bytes(self.weights, save_safetensors(weights, metadata))
+        run = {"digest": state_digest(weights), "config": config_to_yaml(config) if config is not None else None}
+        # One metadata key: safetensors orders several as a hash map does, so the bytes would vary.
+        atomic_write_bytes(self.weights, save_safetensors(weights, {"run": json.dumps(run, sort_keys=True)}))
 
     def verify_weights(self, config: RecipeConfig) -> None:
         """Refuse a damaged model.safetensors, or one of another config (its metadata)."""
         try:
             with safe_open(str(self.weights), "pt") as f:
-                metadata = f.metadata() or {}
+                metadata = json.loads((f.metadata() or {}).get("run", "{}"))
             weights = load_file(str(self.weights))
         except Exception as error:
             raise DamagedFileError(f"{self.weights} cannot be read ({_first_line(error)}): it is "
