@@ -49,7 +49,7 @@ def holds_cell(cell: Cell, out: Path) -> bool:
     if not saved.is_file():
         return True
     return _saved_yaml(str(saved), saved.stat().st_mtime_ns) == _resolved_yaml(
-        cell.method.recipe, json.dumps(dict(cell.overrides), sort_keys=True))
+        cell.method.recipe, json.dumps(dict(cell.overrides)))  # in order: the YAML keeps it
 
 
 @functools.lru_cache(maxsize=4096)
