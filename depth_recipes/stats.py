@@ -46,10 +46,11 @@ class PairedComparison:
     points: bool = False  # the metric is a percentage: changes are in percentage points
 
     def change(self, value: float | None = None) -> float:
-        """``value`` (default: the mean difference) as a change: % of the baseline, or points."""
+        """``value`` (default: the mean difference) as a change: % of the baseline, or percentage
+        points for the fractions of :data:`PERCENT_METRICS` (stored in [0, 1])."""
         value = self.mean_diff if value is None else value
         if self.points:
-            return value
+            return 100.0 * value
         return 100.0 * value / self.baseline_mean if self.baseline_mean else math.nan
 
     @property

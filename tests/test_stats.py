@@ -73,6 +73,6 @@ def test_no_spread_gives_no_test_rather_than_p_zero():
 
 
 def test_percentage_metrics_change_in_points():
-    c = paired_comparison([5.2, 5.0], [2.7, 2.9], metric="delta1")
-    assert c.points and c.unit == "pp" and c.change() == pytest.approx(2.3)
+    c = paired_comparison([0.052, 0.050], [0.027, 0.029], metric="delta1")  # δ is stored as a fraction
+    assert c.points and c.unit == "pp" and c.change() == pytest.approx(2.3)  # 2.7 % → 5.1 %: +2.3 points
     assert paired_comparison([5.2, 5.0], [2.7, 2.9], metric="abs_rel").change() == pytest.approx(100 * 2.3 / 2.8)
