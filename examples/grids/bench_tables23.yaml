@@ -7,8 +7,8 @@
 #   depth-recipes ablate examples/grids/bench_tables23.yaml --out docs/grids/bench_tables23 --workers 2
 name: "Tables 2-3 (bench protocol): meta-initialization vs DSL, random init"
 description: >-
-  meta_init (1 meta epoch of L = 4 inner SGD steps at the piloted alpha, then 3 supervised
-  epochs) against DSL (3 epochs) and DSL for as many gradient steps and images (1 x 4 + 3 = 7
+  meta_init (1 meta epoch of L = 4 inner SGD steps at the piloted alpha, then 5 supervised
+  epochs) against DSL (5 epochs) and DSL for as many gradient steps and images (1 x 4 + 5 = 9
   epochs); 2,048 HM3D-stand-in images at 48 x 48.
 recipes:
   - {name: supervised, id: dsl, label: DSL}
