@@ -270,6 +270,9 @@ def test_an_interrupted_driver_takes_its_cells_down(stub, tmp_path, monkeypatch)
     """Ctrl-C in the driver (SIGINT while it waits on two 60 s cells) kills both cell processes."""
     monkeypatch.setenv("STUB_SECONDS", "60")
     grid = parse_grid(tiny_grid(seeds=[0]))
+    # Python raises KeyboardInterrupt only under its own SIGINT handler, which it does not install when
+    # started with SIGINT ignored (a background job of a shell without job control): install it here.
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     started = time.monotonic()
     timer = threading.Timer(5.0, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
@@ -278,6 +281,7 @@ def test_an_interrupted_driver_takes_its_cells_down(stub, tmp_path, monkeypatch)
             run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, inherited)
     assert time.monotonic() - started < 30  # neither 60 s cell ran out
     for cell in grid.cells:
         assert "stub cell" in (tmp_path / "cells" / cell.name / "log.txt").read_text()  # both had started
