@@ -26,7 +26,7 @@ from .recipes import create_recipe, list_recipes, recipe_description
 from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
 from .report import metrics_table
 from .standin import StandinError, add_pretrain_encoder_parser, run_pretrain_encoder
-from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights
+from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights, shutdown_distributed
 from .training.run_folder import WeightsFileError
 
 __all__ = ["main", "EXPECTED_ERRORS"]
@@ -228,6 +228,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = _message(error)
         print(f"depth-recipes {args.command}: error: {message}", file=sys.stderr)
         return 2
+    finally:
+        shutdown_distributed()  # under torchrun: the group, before interpreter exit can abort on it
 
 
 def _message(error: BaseException) -> str:

@@ -8,6 +8,8 @@ Local mode (``process_group=dist.group.WORLD``, a plain model): each rank explor
 tasks, and the meta step is taken on the mean of the ranks' θᴸ.
 """
 
+import gc
+
 import pytest
 import torch
 import torch.distributed as dist
@@ -31,9 +33,31 @@ def model():
     return torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.Tanh(), torch.nn.Linear(5, 1))
 
 
-def worker(rank, init_file, out_dir):
+def in_process_group(rank, run, init_file, out_dir):
+    """``run(rank, out_dir)`` on a gloo group, destroyed only once nothing holds the group.
+
+    DDP and a local-mode ReptileOptimizer keep a reference to their process group. Were one
+    still alive at exit, gloo's threads would be torn down during interpreter finalisation, which
+    now and then aborts the process ("terminate called without an active exception", SIGABRT).
+    So ``run`` returns (its objects die with its frame), the garbage is collected, and the ranks
+    meet at a barrier before the group is destroyed.
+    """
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=WORLD)
+    try:
+        run(rank, out_dir)
+        gc.collect()
+        dist.barrier()
+    finally:
+        dist.destroy_process_group()
+
+
+def spawn(run, out_dir):
+    """``run`` on WORLD processes, each a rank of one gloo group."""
+    mp.spawn(in_process_group, args=(run, str(out_dir / "init"), str(out_dir)), nprocs=WORLD, join=True)
+
+
+def worker(rank, out_dir):
     net = torch.nn.parallel.DistributedDataParallel(model())
     opt = ReptileOptimizer(torch.optim.SGD(net.parameters(), lr=0.1), STEPS, meta_lr=0.5)
     sampler = DistributedSampler(data(), num_replicas=WORLD, rank=rank, shuffle=False)
@@ -42,11 +66,10 @@ def worker(rank, init_file, out_dir):
         torch.nn.functional.mse_loss(net(x), y).backward()
         opt.step()
     torch.save([p.detach() for p in net.module.parameters()], f"{out_dir}/rank{rank}.pt")
-    dist.destroy_process_group()
 
 
 def test_ranks_stay_in_sync_and_match_one_process(tmp_path):
-    mp.spawn(worker, args=(str(tmp_path / "init"), str(tmp_path)), nprocs=WORLD, join=True)
+    spawn(worker, tmp_path)
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(WORLD)]
     for a, b in zip(*ranks, strict=True):
         assert torch.equal(a, b)
@@ -112,9 +135,7 @@ def checkpoint_round_trip(make, batches, path):
     return [p.detach() for p in net.parameters()], [p.detach() for p in net2.parameters()]
 
 
-def all_phases(rank, init_file, out_dir):
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=WORLD)
+def all_phases(rank, out_dir):
     batches, out = local_batches(rank), {}
 
     net = model()
@@ -166,13 +187,12 @@ def all_phases(rank, init_file, out_dir):
     out["loss_raise"] = (raised, all(torch.equal(p, s) for p, s in
                                      zip(net.parameters(), opt.meta_parameters(), strict=True)))
     torch.save(out, f"{out_dir}/phases{rank}.pt")
-    dist.destroy_process_group()
 
 
 @pytest.fixture(scope="module")
 def phases(tmp_path_factory):
     out = tmp_path_factory.mktemp("phases")
-    mp.spawn(all_phases, args=(str(out / "init"), str(out)), nprocs=WORLD, join=True)
+    spawn(all_phases, out)
     return [torch.load(out / f"phases{r}.pt", weights_only=True) for r in range(WORLD)]
 
 

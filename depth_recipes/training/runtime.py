@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import random
 import zlib
@@ -13,7 +14,8 @@ import torch.distributed as dist
 
 from ..recipes.config import ConfigError
 
-__all__ = ["resolve_device", "init_distributed", "seed_of", "seed_everything", "bars_disabled"]
+__all__ = ["resolve_device", "init_distributed", "shutdown_distributed", "seed_of", "seed_everything",
+           "bars_disabled"]
 
 
 def resolve_device(name: str) -> torch.device:
@@ -43,6 +45,18 @@ def init_distributed(device: str) -> tuple[int, int]:
         cuda = device.startswith("cuda") or device == "auto" and torch.cuda.is_available()
         dist.init_process_group("nccl" if cuda else "gloo")
     return dist.get_rank(), dist.get_world_size()
+
+
+def shutdown_distributed() -> None:
+    """Destroys the default process group, if any, once the objects that held it are collected.
+
+    For the end of a process that ``init_distributed`` joined: a group (held by DDP or a
+    local-mode ReptileOptimizer) still alive at interpreter exit has its gloo threads torn down
+    during finalisation, which now and then aborts the process with SIGABRT.
+    """
+    if dist.is_available() and dist.is_initialized():
+        gc.collect()
+        dist.destroy_process_group()
 
 
 def seed_of(*keys: Any) -> int:
