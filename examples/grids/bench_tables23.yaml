@@ -14,7 +14,9 @@ recipes:
   - {name: supervised, id: dsl, label: DSL}
   - {id: dsl_matched, label: "DSL, compute-matched", match: meta_init}
   - {name: meta_init, label: "+Meta (Algorithm 1)"}
-encoders: [resnet18, convnext_atto]
+# ResNet-18 only: two encoders x 5 seeds is ~4 h of this 2-core machine per grid; ConvNeXt-atto
+# (add it here) is left for a machine with more cores.
+encoders: [resnet18]
 train: [synthetic/hm3d]
 test: [synthetic/hm3d, synthetic/va, synthetic/nyu, synthetic/replica]
 seeds: [0, 1, 2, 3, 4]
