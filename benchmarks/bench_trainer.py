@@ -3,7 +3,7 @@
 * **Supervised stage.** ``create_recipe("supervised", ...).run(out)`` against a bare loop: the
   same DepthNet (same seed, same init), the same synthetic dataset and batch order (the
   permutation of each epoch drawn from (seed, stage, epoch), as run folders promise), the
-  same loss, ``torch.optim.AdamW`` with the recipe's lr and weight decay.
+  same loss, ``torch.optim.AdamW`` with the recipe's lr and weight decay (fused where the trainer fuses it).
 * **Meta stage.** ``create_recipe("meta_only", ...).run(out)`` against a bare
   ``ReptileOptimizer(SGD(α), L, β)`` + ``FineGrainedTasks`` loop over the same data.
 * **Checkpoints.** The same run with ``checkpoint_every=4`` (a checkpoint every 4 optimizer
@@ -50,6 +50,7 @@ from depth_recipes.data import create_dataset
 from depth_recipes.losses import DepthLoss
 from depth_recipes.models import DepthNet
 from depth_recipes.recipes import create_recipe
+from depth_recipes.training.stages import fused_if_supported
 from reptile_opt import FineGrainedTasks, ReptileOptimizer
 
 BATCH = 8
@@ -142,7 +143,9 @@ def bare_run(args, stage: str) -> tuple[StepStamps, DepthNet]:
                 opt.step()
     else:
         train = config.train
-        opt = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+        params = list(model.parameters())
+        opt = torch.optim.AdamW(params, lr=train.lr, weight_decay=train.weight_decay,
+                                **fused_if_supported(torch.optim.AdamW, params))
         with StepStamps("AdamW") as stamps:
             for epoch in range(train.epochs):
                 for batch in epoch_batches(data, config.seed, 0, epoch):

@@ -11,7 +11,7 @@ images: 1,024 renders of 128 HM3D-stand-in rooms at 48 × 48) three ways,
 
 and tested zero-shot on ``synthetic/va``, ``synthetic/nyu`` and ``synthetic/replica`` (median
 scaling, 10 m cap), beside a constant prediction. The three runs are a one-seed grid
-(``depth_recipes.ablate``) whose cells live under ``OUT/cells/``, two at a time.
+(``depth_recipes.ablate``) whose cells live under ``OUT/cells/``, all three at once.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class DemoError(RuntimeError):
     """A run of the demo failed; the message names its log."""
 
 # The benchmark protocol (preset=bench) on half its training images and half its test images,
-# so that the three runs fit in a few minutes on two cores (one run per core).
+# so that the three runs fit in a few minutes on two cores.
 DEMO_OVERRIDES = {
     "preset": "bench",
     "model.encoder": "resnet18",
@@ -108,12 +108,14 @@ def _verdict(results: dict, zero_shot: list[str]) -> str:
 
 
 def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, panels: int = 3,
-             workers: int = 2) -> str:
+             workers: int = 3) -> str:
     """Train (or resume) the three runs (``workers`` at a time, one thread each), write
     ``tables.md``, ``report.html`` and ``results.json``; the summary text. A run that fails raises
     :class:`DemoError` naming its log."""
     out = Path(out)
     grid = demo_grid(overrides)
+    # All three at once, even on two cores: two at a time leaves one core idle while the third
+    # run (DSL, the shortest) waits, and the wall time is then DSL + matched DSL in sequence.
     outcome = run_grid(grid, out, workers=workers, threads=1, outputs=False)
     if outcome.failed:
         failed = outcome.failed[0]

@@ -18,9 +18,9 @@ from safetensors.torch import load_file
 
 from depth_recipes import DepthNet
 from depth_recipes.recipes import ConfigError, Stage, compute_matched_overrides, create_recipe, list_recipes
-from depth_recipes.recipes.config import MetaConfig, config_to_yaml, load_config
+from depth_recipes.recipes.config import MetaConfig, StageConfig, config_to_yaml, load_config
 from depth_recipes.train import RunFolder
-from depth_recipes.training import ReptileStage, stage_runner
+from depth_recipes.training import ReptileStage, SupervisedStage, stage_runner
 
 from .tiny import TINY
 
@@ -98,6 +98,33 @@ def test_explore_distance_is_the_inner_trajectorys_displacement():
         moved = sum(float((p.detach() - s).pow(2).sum()) for p, s in zip(model.parameters(), start, strict=True)) ** 0.5
         assert row["explore_distance"] == pytest.approx(moved / settings.meta_lr, rel=1e-5)
         assert row["loss_drop"] == pytest.approx(1 - row["loss_last"] / row["loss_first"])
+
+
+@pytest.mark.parametrize("optimizer", ["adamw", "adam", "sgd"])
+def test_supervised_stage_fuses_adam_and_follows_the_unfused_reference(optimizer):
+    """Adam/AdamW take torch's fused kernel (one pass per tensor): the trajectory is the for-loop
+    implementation's up to rounding. SGD is left as it is."""
+    def loss(net, batch):
+        return torch.nn.functional.mse_loss(net(batch["x"]), batch["y"])
+
+    def net():
+        torch.manual_seed(0)
+        return torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+
+    settings = StageConfig(lr=0.01, weight_decay=0.1, optimizer=optimizer, batch_size=4)
+    model, reference = net(), net()
+    runner = SupervisedStage(Stage("train", "supervised", 1, settings), model, loss, updates=5, seed=0)
+    assert runner.optimizer.defaults.get("fused") is (None if optimizer == "sgd" else True)
+    make = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam, "sgd": torch.optim.SGD}[optimizer]
+    plain = make(reference.parameters(), lr=0.01, weight_decay=0.1, foreach=False)
+    batches = [{"x": torch.randn(4, 3), "y": torch.randn(4, 1)} for _ in range(5)]
+    assert len(list(runner.updates(model, batches))) == 5
+    for batch in batches:
+        plain.zero_grad()
+        loss(reference, batch).backward()
+        plain.step()
+    for p, q in zip(model.parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
 
 def test_stage_kinds_are_checked():

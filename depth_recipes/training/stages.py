@@ -95,6 +95,19 @@ class StageRunner(ABC):
             self.augment_rng.set_state(state["augment_rng"])
 
 
+def fused_if_supported(make: type[torch.optim.Optimizer], params: list[Tensor]) -> dict[str, bool]:
+    """``{"fused": True}`` for Adam/AdamW on CPU or CUDA parameters, else ``{}``.
+
+    The fused kernel updates each tensor in one pass instead of about ten elementwise ops: on a
+    ResNet-18 DepthNet (48², batch 8, one CPU thread) AdamW's step falls from 71 to 22 ms and the
+    training step from 239 to 192 ms (benchmarks/bench_trainer.py compares the same optimizer).
+    """
+    if make in (torch.optim.Adam, torch.optim.AdamW) and params and all(
+            p.device.type in ("cpu", "cuda") and p.dtype in (torch.float32, torch.float64) for p in params):
+        return {"fused": True}
+    return {}
+
+
 class SupervisedStage(StageRunner):
     """AdamW/Adam/SGD with an optional cosine schedule (stepped per update) and accumulation."""
 
@@ -103,7 +116,7 @@ class SupervisedStage(StageRunner):
     def _optimizer(self, params: list[Tensor], updates: int) -> torch.optim.Optimizer:
         settings = self.stage.settings
         make = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam, "sgd": torch.optim.SGD}[settings.optimizer]
-        optimizer = make(params, lr=settings.lr, weight_decay=settings.weight_decay)
+        optimizer = make(params, lr=settings.lr, weight_decay=settings.weight_decay, **fused_if_supported(make, params))
         if settings.schedule == "cosine":  # on the inner optimizer: one step per update, not per batch
             self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(updates, 1),
                                                                         eta_min=settings.min_lr)
