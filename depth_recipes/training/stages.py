@@ -99,8 +99,8 @@ def fused_if_supported(make: type[torch.optim.Optimizer], params: list[Tensor]) 
     """``{"fused": True}`` for Adam/AdamW on CPU or CUDA parameters, else ``{}``.
 
     The fused kernel updates each tensor in one pass instead of about ten elementwise ops: on a
-    ResNet-18 DepthNet (48², batch 8, one CPU thread) AdamW's step falls from 71 to 22 ms and the
-    training step from 239 to 192 ms (benchmarks/bench_trainer.py compares the same optimizer).
+    ResNet-18 DepthNet (48², batch 8, one CPU thread) AdamW's step falls from 61 to 18 ms and the
+    training step from 218 to 171 ms (benchmarks/bench_adamw.py).
     """
     if make in (torch.optim.Adam, torch.optim.AdamW) and params and all(
             p.device.type in ("cpu", "cuda") and p.dtype in (torch.float32, torch.float64) for p in params):
