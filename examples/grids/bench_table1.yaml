@@ -8,7 +8,11 @@ recipes:
   - {name: supervised, id: dsl, label: DSL}
   - {id: dsl_matched, label: "DSL, compute-matched", match: meta_only}
   - {name: meta_only, label: "Meta-only"}
-encoders: [resnet18, convnext_atto]
+# ResNet-18 only. On this protocol no second encoder piloted so far learns to the gates: ConvNeXt-atto
+# (five settings), RegNetX-200MF and MobileNetV3-Large stay above 0.85x the constant on the
+# validation split's NYU (docs/results.md, "A second encoder"); cells of theirs would compare
+# constants. Add one here once a pilot (examples/pilot_bench.py --bench) clears the gates.
+encoders: [resnet18]
 train: [synthetic/replica, synthetic/hm3d]
 test: [synthetic/va, synthetic/nyu]
 seeds: [0, 1, 2, 3, 4]

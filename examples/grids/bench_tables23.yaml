@@ -14,8 +14,10 @@ recipes:
   - {name: supervised, id: dsl, label: DSL}
   - {id: dsl_matched, label: "DSL, compute-matched", match: meta_init}
   - {name: meta_init, label: "+Meta (Algorithm 1)"}
-# ResNet-18 only: two encoders x 5 seeds is ~4 h of this 2-core machine per grid; ConvNeXt-atto
-# (add it here) is left for a machine with more cores.
+# ResNet-18 only. On this protocol no second encoder piloted so far learns to the gates: ConvNeXt-atto
+# (five settings), RegNetX-200MF and MobileNetV3-Large stay above 0.85x the constant on the
+# validation split's NYU (docs/results.md, "A second encoder"); cells of theirs would compare
+# constants. Add one here once a pilot (examples/pilot_bench.py --bench) clears the gates.
 encoders: [resnet18]
 train: [synthetic/hm3d]
 test: [synthetic/hm3d, synthetic/va, synthetic/nyu, synthetic/replica]
