@@ -229,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"depth-recipes {args.command}: error: {message}", file=sys.stderr)
         return 2
     finally:
-        shutdown_distributed()  # under torchrun: the group, before interpreter exit can abort on it
+        shutdown_distributed()  # the group it joined under torchrun, before interpreter exit can abort on it
 
 
 def _message(error: BaseException) -> str:

@@ -11,8 +11,10 @@ import time
 
 import pytest
 import torch
+import torch.distributed as dist
 from safetensors.torch import load_file
 
+from depth_recipes import cli
 from depth_recipes.train import RunFolder
 
 from .test_cli import TINY_ARGS
@@ -27,6 +29,17 @@ def torchrun(out, *args, wait=True):
         return subprocess.Popen(command, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
     return subprocess.run(command, env=ENV, capture_output=True, text=True, timeout=300)
+
+
+def test_the_cli_leaves_a_callers_process_group_alone(tmp_path, capsys):
+    # It destroys only the group it joined under torchrun: a script's own group is the script's.
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'init'}", rank=0, world_size=1)
+    try:
+        assert cli.main(["show", "meta_init"]) == 0
+        assert dist.is_initialized()
+    finally:
+        dist.destroy_process_group()
+    assert "meta_init" in capsys.readouterr().out
 
 
 @pytest.mark.slow

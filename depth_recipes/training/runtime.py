@@ -37,26 +37,36 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+# The default group this process joined in init_distributed, the only one shutdown_distributed
+# destroys: a caller's own group (say, a script that calls cli.main) is the caller's to end.
+_joined_group: Any = None
+
+
 def init_distributed(device: str) -> tuple[int, int]:
     """(rank, world size): joins the process group torchrun describes (WORLD_SIZE > 1) if needed."""
+    global _joined_group
     if not dist.is_initialized():
         if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
             return 0, 1
         cuda = device.startswith("cuda") or device == "auto" and torch.cuda.is_available()
         dist.init_process_group("nccl" if cuda else "gloo")
+        _joined_group = dist.group.WORLD
     return dist.get_rank(), dist.get_world_size()
 
 
 def shutdown_distributed() -> None:
-    """Destroys the default process group, if any, once the objects that held it are collected.
+    """Destroys the process group that ``init_distributed`` joined, once the objects that held it
+    are collected; a group the caller made stays.
 
-    For the end of a process that ``init_distributed`` joined: a group (held by DDP or a
-    local-mode ReptileOptimizer) still alive at interpreter exit has its gloo threads torn down
-    during finalisation, which now and then aborts the process with SIGABRT.
+    For the end of a process: a group (held by DDP or a local-mode ReptileOptimizer) still alive
+    at interpreter exit has its gloo threads torn down during finalisation, which now and then
+    aborts the process with SIGABRT.
     """
-    if dist.is_available() and dist.is_initialized():
+    global _joined_group
+    if _joined_group is not None and dist.is_initialized() and dist.group.WORLD is _joined_group:
         gc.collect()
         dist.destroy_process_group()
+    _joined_group = None
 
 
 def seed_of(*keys: Any) -> int:
