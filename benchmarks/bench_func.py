@@ -53,9 +53,9 @@ class DeepCopyLoop:
                 inner.zero_grad()
                 mse(learner(x[k]), y[k]).backward()
                 inner.step()
-            for t, p in zip(total, learner.parameters()):
+            for t, p in zip(total, learner.parameters(), strict=True):
                 t += p.detach()
-        for p, t in zip(self.model.parameters(), total):
+        for p, t in zip(self.model.parameters(), total, strict=True):
             p.grad = p.detach() - t / x.shape[0]
         self.meta_optimizer.step()
 
@@ -72,7 +72,7 @@ def task_batch(k: int, generator: torch.Generator, shots: int = SHOTS, device: s
 def check_same_meta_step(reference, others) -> None:
     """After one step each, every engine's model equals the deep-copy loop's (to rounding)."""
     for other in others:
-        for a, b in zip(reference.model.parameters(), other.model.parameters()):
+        for a, b in zip(reference.model.parameters(), other.model.parameters(), strict=True):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 

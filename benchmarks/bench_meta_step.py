@@ -105,7 +105,7 @@ class PaperPseudoCode:
         for _ in range(L):
             inner_step(inner_model, inner_optimizer, x, y)
         with torch.no_grad():
-            for meta_param, inner_param in zip(self.meta_model.parameters(), inner_model.parameters()):
+            for meta_param, inner_param in zip(self.meta_model.parameters(), inner_model.parameters(), strict=True):
                 meta_param.grad = meta_param - inner_param
         self.meta_optimizer.step()
 
@@ -149,7 +149,7 @@ def lerp_into_explored(meta, explored, beta):
 def fused_pass(meta, explored, beta):
     """One pass writing both, the check folded in: where any θᴸ is not finite both keep θ_meta."""
     bad = torch.stack([e.isfinite().logical_not().any() for e in explored]).any()
-    for m, e in zip(meta, explored):
+    for m, e in zip(meta, explored, strict=True):
         new = torch.where(bad, m, torch.lerp(m, e, beta))
         m.copy_(new)
         e.copy_(new)
@@ -157,7 +157,7 @@ def fused_pass(meta, explored, beta):
 
 
 def fused_pass_no_check(meta, explored, beta):
-    for m, e in zip(meta, explored):
+    for m, e in zip(meta, explored, strict=True):
         new = torch.lerp(m, e, beta)
         m.copy_(new)
         e.copy_(new)
@@ -179,7 +179,7 @@ class HandMetaStep(Plain):
             reference = [m.clone() for m in meta], [e.clone() for e in explored]
             self.step(meta, explored, META_LR)
             eager_meta_step(*reference, META_LR)
-            assert all(torch.equal(a, b) for a, b in zip(meta + explored, reference[0] + reference[1]))
+            assert all(torch.equal(a, b) for a, b in zip(meta + explored, reference[0] + reference[1], strict=True))
 
     def meta_iteration(self, x, y):
         super().meta_iteration(x, y)

@@ -139,7 +139,7 @@ def in_order(variants: dict, round_: int) -> list:
 
 def report_ratio(label: str, numerator_times: list[float], denominator_times: list[float]) -> None:
     """Median-of-medians ratio and the quartiles of the per-round ratios (of times: a / b)."""
-    per_round = sorted(a / b for a, b in zip(numerator_times, denominator_times))
+    per_round = sorted(a / b for a, b in zip(numerator_times, denominator_times, strict=True))
     q = statistics.quantiles(per_round, n=4) if len(per_round) > 1 else per_round * 3
     ratio = statistics.median(numerator_times) / statistics.median(denominator_times)
     print(f"  {label}: {ratio:.3f} (per round: median {statistics.median(per_round):.3f}, "
@@ -184,8 +184,8 @@ def pieces(model: torch.nn.Module, calls: int) -> dict[str, float]:
         check = ("finiteness check (all_finite)", lambda: functional.all_finite(params))
     passes = {
         check[0]: check[1],
-        "lerp": lambda: [s.lerp_(p, 0.5) for s, p in zip(slow, params)],
-        "copy back": lambda: [p.copy_(s) for p, s in zip(params, slow)],
+        "lerp": lambda: [s.lerp_(p, 0.5) for s, p in zip(slow, params, strict=True)],
+        "copy back": lambda: [p.copy_(s) for p, s in zip(params, slow, strict=True)],
     }
     times: dict[str, list[float]] = {name: [] for name in passes}
     with torch.no_grad():

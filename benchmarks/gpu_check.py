@@ -328,7 +328,7 @@ def print_table(rows: list[Row]) -> None:
         "—" if r.met is None else ("yes" if r.met else "NO"),
     ) for r in rows]
     widths = [max(len(c[i]) for c in cells) for i in range(len(header))]
-    line = lambda c: "| " + " | ".join(s.ljust(w) for s, w in zip(c, widths)) + " |"  # noqa: E731
+    line = lambda c: "| " + " | ".join(s.ljust(w) for s, w in zip(c, widths, strict=True)) + " |"  # noqa: E731
     print(line(header))
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for c in cells[1:]:

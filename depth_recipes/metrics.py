@@ -207,12 +207,12 @@ class DepthEvaluator:
         for name in METRIC_NAMES:
             values = [r[name] for r in self.images]
             if self.pooling == "pixel" and name in ("rmse", "rmse_log"):  # pool squared errors
-                mean = math.sqrt(sum(w * v * v for w, v in zip(weights, values)) / total)
+                mean = math.sqrt(sum(w * v * v for w, v in zip(weights, values, strict=True)) / total)
             else:
-                mean = sum(w * v for w, v in zip(weights, values)) / total
+                mean = sum(w * v for w, v in zip(weights, values, strict=True)) / total
             out[name] = mean
         pixels = sum(self.counts)
-        mean_abs = sum(n * r["mae"] for n, r in zip(self.counts, self.images)) / pixels
-        mean_sq = sum(n * r["mean_sq_error"] for n, r in zip(self.counts, self.images)) / pixels
+        mean_abs = sum(n * r["mae"] for n, r in zip(self.counts, self.images, strict=True)) / pixels
+        mean_sq = sum(n * r["mean_sq_error"] for n, r in zip(self.counts, self.images, strict=True)) / pixels
         out["error_var"] = max(mean_sq - mean_abs**2, 0.0)
         return out

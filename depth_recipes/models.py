@@ -68,7 +68,7 @@ class DepthDecoder(nn.Module):
 
     def forward(self, features: list[Tensor]) -> Tensor:
         x = features[-1]
-        for up, fuse, skip in zip(self.up, self.fuse, self.skips):
+        for up, fuse, skip in zip(self.up, self.fuse, self.skips, strict=True):
             x = F.interpolate(up(x), scale_factor=2, mode="bilinear", align_corners=False)
             if skip is not None:
                 feature = features[skip]

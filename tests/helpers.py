@@ -8,7 +8,7 @@ from reptile_opt.testing.strategies import make_inner_optimizer
 
 
 def quadratic_loss(params, targets):
-    return sum(((p - t) ** 2).sum() * (i + 1) for i, (p, t) in enumerate(zip(params, targets)))
+    return sum(((p - t) ** 2).sum() * (i + 1) for i, (p, t) in enumerate(zip(params, targets, strict=True)))
 
 
 def clone_params(params):

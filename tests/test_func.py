@@ -50,10 +50,10 @@ def test_functional_optimizers_follow_torch_optim(params, pair, steps):
     state = opt.init(fparams)
     for _ in range(steps):
         torch_opt.zero_grad()
-        sum(((p - t) ** 2 * (1 + p.abs())).sum() for p, t in zip(torch_params, targets)).backward()
+        sum(((p - t) ** 2 * (1 + p.abs())).sum() for p, t in zip(torch_params, targets, strict=True)).backward()
         torch_opt.step()
         grads = {str(i): 2 * (p - t) * (1 + p.abs()) + ((p - t) ** 2) * torch.sign(p)
-                 for i, (p, t) in enumerate(zip(fparams.values(), targets))}
+                 for i, (p, t) in enumerate(zip(fparams.values(), targets, strict=True))}
         fparams, state = opt.update(grads, state, fparams)
     for i, p in enumerate(torch_params):
         torch.testing.assert_close(fparams[str(i)], p.detach(), rtol=1e-6, atol=1e-6)
@@ -80,7 +80,7 @@ def test_vmap_and_serial_engines_agree(width, k, n, steps, meta_lr, seed, use_ad
         br = BatchedReptile(model, mse, steps, inner, meta_lr, engine=engine)
         br.step(batch)
         results.append([p.detach() for p in model.parameters()])
-    for a, b in zip(*results):
+    for a, b in zip(*results, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
@@ -99,7 +99,7 @@ def test_meta_update_is_the_interpolation_toward_the_mean_trajectory(k, steps, m
     model = mlp(3, seed, torch.float64)
     start = [p.detach().clone() for p in model.parameters()]
     BatchedReptile(model, mse, steps, sgd(0.1), meta_lr, chunk_size=2).step((x, y))
-    for i, (s, p) in enumerate(zip(start, model.parameters())):
+    for i, (s, p) in enumerate(zip(start, model.parameters(), strict=True)):
         mean = torch.stack([f[i] for f in finals]).mean(0)
         torch.testing.assert_close(p.detach(), s + meta_lr * (mean - s), rtol=1e-10, atol=1e-12)
 
@@ -114,7 +114,7 @@ def test_chunks_give_the_same_meta_step(engine):
         results.append(([p.detach() for p in model.parameters()], loss))
     for params, loss in results[1:]:
         torch.testing.assert_close(loss, results[0][1], rtol=1e-12, atol=1e-12)
-        for a, b in zip(params, results[0][0]):
+        for a, b in zip(params, results[0][0], strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
@@ -128,7 +128,7 @@ def test_one_task_equals_reptile_optimizer():
         opt.step()
     other = mlp(4)
     BatchedReptile(other, mse, 3, adam(0.01), 0.5).step((x, y))
-    for a, b in zip(model.parameters(), other.parameters()):
+    for a, b in zip(model.parameters(), other.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
 
 
@@ -171,7 +171,7 @@ def test_state_round_trip_resumes_bit_exactly(tmp_path, engine):
     for b in batches[2:]:
         br2.step(b)
     assert br2.meta_step_count == 4
-    for a, b in zip(straight.parameters(), second.parameters()):
+    for a, b in zip(straight.parameters(), second.parameters(), strict=True):
         assert torch.equal(a, b)
 
 
@@ -208,7 +208,7 @@ def test_second_order_maml_passes_gradcheck_through_two_inner_steps():
     names = [n for n, _ in model.named_parameters()]
 
     def meta_loss(*tensors):
-        return maml.meta_loss(dict(zip(names, tensors)), support, query)
+        return maml.meta_loss(dict(zip(names, tensors, strict=True)), support, query)
 
     inputs = tuple(p.detach().clone().requires_grad_() for p in model.parameters())
     assert torch.autograd.gradcheck(meta_loss, inputs, eps=1e-6, atol=1e-5)
@@ -222,16 +222,16 @@ def reference_maml_grads(model, support, query, steps, lr, first_order):
     names = [n for n, _ in model.named_parameters()]
 
     def loss_at(weights, x, y):
-        return mse(torch.func.functional_call(model, dict(zip(names, weights)), (x,)), y)
+        return mse(torch.func.functional_call(model, dict(zip(names, weights, strict=True)), (x,)), y)
 
     for t in range(k):
         fast = params
         for _ in range(steps):
             grads = torch.autograd.grad(loss_at(fast, support[0][t], support[1][t]), fast,
                                         create_graph=not first_order)
-            fast = [p - lr * g for p, g in zip(fast, grads)]
+            fast = [p - lr * g for p, g in zip(fast, grads, strict=True)]
         query_loss = loss_at(fast, query[0][t], query[1][t])
-        for acc, g in zip(total, torch.autograd.grad(query_loss, params)):
+        for acc, g in zip(total, torch.autograd.grad(query_loss, params), strict=True):
             acc += g / k
     return total
 
@@ -242,7 +242,7 @@ def test_maml_matches_an_autograd_reference(first_order):
     model = mlp(4, dtype=torch.float64)
     expected = reference_maml_grads(model, support, query, 2, 0.1, first_order)
     MAML(model, mse, inner_steps=2, inner_lr=0.1, first_order=first_order).step(support, query)
-    for p, e in zip(model.parameters(), expected):
+    for p, e in zip(model.parameters(), expected, strict=True):
         torch.testing.assert_close(p.grad, e, rtol=1e-10, atol=1e-12)
 
 
@@ -314,7 +314,7 @@ def test_batched_reptile_non_finite_raises_with_the_model_untouched(engine, pois
     before = [p.detach().clone() for p in model.parameters()]
     with pytest.raises(NonFiniteError, match="BatchedReptile: a non-finite inner loss or trajectory"):
         br.step((x, y))
-    for b, p in zip(before, model.parameters()):
+    for b, p in zip(before, model.parameters(), strict=True):
         assert torch.equal(b, p.detach())
     assert br.meta_step_count == 0 and not br.meta_optimizer.state
 
@@ -366,7 +366,7 @@ def test_batched_reptile_refuses_bad_batches_before_touching_the_model(case, eng
     before = [p.detach().clone() for p in model.parameters()]
     with pytest.raises(error, match=message):
         BatchedReptile(model, mse, 1, engine=engine).step(batch)
-    assert all(torch.equal(b, p) for b, p in zip(before, model.parameters()))
+    assert all(torch.equal(b, p) for b, p in zip(before, model.parameters(), strict=True))
 
 
 @pytest.mark.parametrize("case", range(len(bad_batches())))
@@ -407,7 +407,7 @@ def test_compiled_exploration_equals_eager(engine):
     for seed in range(2):
         for run in runs:
             run.step(task_batch(4, 5, seed))
-    for a, b in zip(runs[0].model.parameters(), runs[1].model.parameters()):
+    for a, b in zip(runs[0].model.parameters(), runs[1].model.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
 
 
@@ -441,7 +441,7 @@ def test_compiled_exploration_keeps_the_non_finite_guarantee():
     y[1, 0] = float("nan")
     with pytest.raises(NonFiniteError):
         br.step((x, y))
-    assert all(torch.equal(a, b) for a, b in zip(before, br.model.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(before, br.model.parameters(), strict=True))
 
 
 @pytest.mark.parametrize("value, error, message", [

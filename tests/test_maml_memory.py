@@ -44,10 +44,10 @@ def step_and_update(chunk_size, first_order, k, steps, seed=0):
 
 
 def assert_same_step(a, b):
-    for x, y in zip(a[0], b[0]):
+    for x, y in zip(a[0], b[0], strict=True):
         torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(a[1], b[1], rtol=1e-12, atol=1e-14)
-    for x, y in zip(a[2], b[2]):
+    for x, y in zip(a[2], b[2], strict=True):
         torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-14)
 
 
@@ -74,7 +74,7 @@ def test_chunked_gradients_accumulate_onto_existing_ones_as_backward_does():
     MAML(model, mse, inner_steps=2, inner_lr=0.3, chunk_size=1).step(support, query)
     fresh = tanh_mlp()
     MAML(fresh, mse, inner_steps=2, inner_lr=0.3, chunk_size=None).step(support, query)
-    for p, q in zip(model.parameters(), fresh.parameters()):
+    for p, q in zip(model.parameters(), fresh.parameters(), strict=True):
         torch.testing.assert_close(p.grad, q.grad + 1, rtol=1e-12, atol=1e-14)
 
 
@@ -97,7 +97,7 @@ def test_one_task_chunks_handle_parameters_the_loss_does_not_reach():
         MAML(model, mse, inner_steps=2, inner_lr=0.3, chunk_size=chunk_size).step(support, query)
         assert model.unused.grad is None  # backward never reaches it, in either mode
         grads.append([p.grad.clone() for p in model.net.parameters()])
-    for a, b in zip(*grads):
+    for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
 
 

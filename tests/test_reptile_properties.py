@@ -34,7 +34,7 @@ def reptile_run(params, name, lr, steps, meta_lr, iterations=1, **kwargs):
 def test_meta_lr_zero_is_the_identity(params, name, lr, steps):
     after, opt = reptile_run(params, name, lr, steps, meta_lr=0.0)
     assert opt.meta_step_count == 1
-    for a, p in zip(after, params):
+    for a, p in zip(after, params, strict=True):
         assert torch.equal(a, p.detach())
 
 
@@ -42,7 +42,7 @@ def test_meta_lr_zero_is_the_identity(params, name, lr, steps):
 def test_meta_lr_one_lands_on_the_explored_weights(params, name, lr, steps):
     after, _ = reptile_run(params, name, lr, steps, meta_lr=1.0)
     explored, _ = run_plain(params, targets_for(params), name, lr, steps)
-    for a, e in zip(after, explored):
+    for a, e in zip(after, explored, strict=True):
         assert torch.equal(a, e)
 
 
@@ -50,7 +50,7 @@ def test_meta_lr_one_lands_on_the_explored_weights(params, name, lr, steps):
 def test_one_inner_step_with_meta_lr_one_is_the_inner_optimizer(params, name, lr, total):
     after, _ = reptile_run(params, name, lr, 1, meta_lr=1.0, iterations=total)
     plain, _ = run_plain(params, targets_for(params), name, lr, total)
-    for a, e in zip(after, plain):
+    for a, e in zip(after, plain, strict=True):
         assert torch.equal(a, e)
 
 
@@ -58,7 +58,7 @@ def test_one_inner_step_with_meta_lr_one_is_the_inner_optimizer(params, name, lr
 def test_meta_update_is_the_interpolation(params, name, lr, steps, meta_lr):
     after, _ = reptile_run(params, name, lr, steps, meta_lr)
     explored, _ = run_plain(params, targets_for(params), name, lr, steps)
-    for a, e, p in zip(after, explored, params):
+    for a, e, p in zip(after, explored, params, strict=True):
         start = p.detach().double()
         expected = start + meta_lr * (e.double() - start)
         tol = 1e-5 if p.dtype == torch.float32 else 1e-12
@@ -76,7 +76,7 @@ def test_lerp_path_equals_explicit_sgd_meta_optimizer_and_reference(params, name
     sgd = functools.partial(PseudoGradientSGD, lr=meta_lr)
     explicit, opt = reptile_run(params, name, lr, steps, meta_lr, meta_optimizer=sgd)
     assert not is_plain_sgd(opt.meta_optimizer)  # the pseudo-gradient path really ran
-    for f, r, e in zip(fast_path, reference, explicit):
+    for f, r, e in zip(fast_path, reference, explicit, strict=True):
         assert torch.equal(f, r)
         tol = 1e-6 if f.dtype == torch.float32 else 1e-14
         torch.testing.assert_close(f, e, rtol=tol, atol=tol)
@@ -89,7 +89,7 @@ def test_functional_foreach_equals_single_tensor(metas, meta_lr):
     fused = [m.detach().clone() for m in metas]
     reptile_update(single, explored, meta_lr, foreach=False)
     reptile_update(fused, explored, meta_lr, foreach=True)
-    for s, f in zip(single, fused):
+    for s, f in zip(single, fused, strict=True):
         assert torch.equal(s, f)
 
 
@@ -113,7 +113,7 @@ def test_fresh_mode_with_batch_size_one_is_lookahead(k, alpha, lr, seed):
     xs = torch.randn(4 * k, 1, 3, generator=g, dtype=torch.float64)
     ys = torch.randn(4 * k, 1, 1, generator=g, dtype=torch.float64)
     w0 = torch.randn(3, 1, generator=g, dtype=torch.float64)
-    stream = list(zip(xs, ys))
+    stream = list(zip(xs, ys, strict=True))
 
     w = torch.nn.Parameter(w0.clone())
     opt = ReptileOptimizer(torch.optim.SGD([w], lr=lr), k, alpha)
@@ -131,7 +131,7 @@ def test_adam_meta_optimizer_moves_toward_the_explored_weights(params, steps, me
     adam = functools.partial(torch.optim.Adam, lr=meta_lr)
     after, _ = reptile_run(params, "sgd", 0.05, steps, 1.0, meta_optimizer=adam)
     explored, _ = run_plain(params, targets_for(params), "sgd", 0.05, steps)
-    for a, e, p in zip(after, explored, params):
+    for a, e, p in zip(after, explored, params, strict=True):
         start = p.detach()
         moved = (e - start).abs() > 1e-9
         assert torch.equal(torch.sign(a - start)[moved], torch.sign(e - start)[moved])
@@ -149,5 +149,5 @@ def test_meta_lr_annealed_to_zero_makes_an_iteration_the_identity(params, steps,
     before = [p.detach().clone() for p in params]
     for _ in range(steps):
         inner_step(opt, params, targets)
-    for b, p in zip(before, params):
+    for b, p in zip(before, params, strict=True):
         assert torch.equal(b, p.detach())

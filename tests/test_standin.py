@@ -54,7 +54,7 @@ def test_render_batch_shapes_range_and_determinism(batch, size, seed):
     assert 0 <= images.min() and images.max() <= 1 and 0 <= masks.min() and masks.max() <= 1
     assert ((0 <= labels) & (labels < len(CLASSES))).all()
     again = render_batch(batch, size, _gen(seed), with_masks=True)
-    assert all(torch.equal(a, b) for a, b in zip((images, labels, masks), again))
+    assert all(torch.equal(a, b) for a, b in zip((images, labels, masks), again, strict=True))
 
 
 def test_render_batch_differs_by_seed_and_along_a_stream():
@@ -181,7 +181,7 @@ class _Oracle(torch.nn.Module):
 
     def __init__(self, images, labels, relabel):
         super().__init__()
-        self.table = {img.sum().item(): relabel(int(label)) for img, label in zip(images, labels)}
+        self.table = {img.sum().item(): relabel(int(label)) for img, label in zip(images, labels, strict=True)}
 
     def forward(self, x):
         return torch.nn.functional.one_hot(torch.tensor([self.table[i.sum().item()] for i in x]), len(CLASSES)).float()

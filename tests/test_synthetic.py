@@ -60,7 +60,7 @@ def test_every_pixel_lies_on_a_room_face_or_a_furniture_face(preset):
     world = cam @ it["pose"][:3, :3].T + it["pose"][:3, 3]
     room = torch.minimum(world, scene.size - world).abs().amin(dim=1)  # distance to the nearest room plane
     distance = room
-    for lo, hi in zip(scene.box_lo, scene.box_hi):
+    for lo, hi in zip(scene.box_lo, scene.box_hi, strict=True):
         outside = torch.maximum(lo - world, world - hi).clamp(min=0).norm(dim=1)
         on_face = torch.minimum(world - lo, hi - world).abs().amin(dim=1)
         distance = torch.minimum(distance, torch.where(outside > 1e-3, outside, on_face))

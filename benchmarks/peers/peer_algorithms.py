@@ -122,7 +122,7 @@ def lookahead_reference(model: nn.Module, loss_fn: LossFn, batches: list, inner,
             with torch.no_grad():
                 if slow is None:
                     slow = [p.detach().clone() for p in params]
-                for p, s in zip(params, slow):
+                for p, s in zip(params, slow, strict=True):
                     s.add_(p - s, alpha=alpha)
                     p.copy_(s)
         trajectory.append([p.detach().clone() for p in params])
@@ -164,7 +164,7 @@ class PaperPseudoCode:
             self.loss_fn(inner_model, batch).backward()
             inner_optimizer.step()
         with torch.no_grad():
-            for meta_param, inner_param in zip(self.model.parameters(), inner_model.parameters()):
+            for meta_param, inner_param in zip(self.model.parameters(), inner_model.parameters(), strict=True):
                 meta_param.grad = meta_param - inner_param
         self.meta_optimizer.step()
 
@@ -199,7 +199,7 @@ class Learn2LearnStyle:
                 self.loss_fn(learner, batch).backward()
                 adapt_opt.step()
             self.adapt_opt_state = adapt_opt.state_dict()
-            for p, ell in zip(self.model.parameters(), learner.parameters()):
+            for p, ell in zip(self.model.parameters(), learner.parameters(), strict=True):
                 p.grad.data.add_(-ell.data)
         for p in self.model.parameters():
             p.grad.data.mul_(1.0 / self.meta_bsz).add_(p.data)
@@ -223,10 +223,10 @@ def reptile_reference(model: nn.Module, loss_fn: LossFn, batches: list, lr: floa
     for batch in batches:
         fast = [t.clone().requires_grad_() for t in theta]
         for _ in range(inner_steps):
-            loss = loss_fn(lambda *a, f=fast: functional_call(model, dict(zip(names, f)), a), batch)
+            loss = loss_fn(lambda *a, f=fast: functional_call(model, dict(zip(names, f, strict=True)), a), batch)
             grads = torch.autograd.grad(loss, fast)
-            fast = [(f - lr * g).detach().requires_grad_() for f, g in zip(fast, grads)]
-        theta = [t + beta * (f.detach() - t) for t, f in zip(theta, fast)]
+            fast = [(f - lr * g).detach().requires_grad_() for f, g in zip(fast, grads, strict=True)]
+        theta = [t + beta * (f.detach() - t) for t, f in zip(theta, fast, strict=True)]
         trajectory.append([t.clone() for t in theta])
     return trajectory
 
@@ -294,10 +294,12 @@ def maml_reference(model: nn.Module, loss, support, query, inner_steps: int, lr:
     for t in range(k):
         fast = params
         for _ in range(inner_steps):
-            inner_loss = loss(functional_call(model, dict(zip(names, fast)), (support[0][t],)), support[1][t])
+            weights = dict(zip(names, fast, strict=True))
+            inner_loss = loss(functional_call(model, weights, (support[0][t],)), support[1][t])
             grads = torch.autograd.grad(inner_loss, fast, create_graph=True)
-            fast = [f - lr * g for f, g in zip(fast, grads)]
-        total = total + loss(functional_call(model, dict(zip(names, fast)), (query[0][t],)), query[1][t]) / k
+            fast = [f - lr * g for f, g in zip(fast, grads, strict=True)]
+        weights = dict(zip(names, fast, strict=True))
+        total = total + loss(functional_call(model, weights, (query[0][t],)), query[1][t]) / k
     return [g.detach() for g in torch.autograd.grad(total, params)]
 
 

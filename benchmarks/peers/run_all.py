@@ -76,7 +76,7 @@ def param_bytes(model: torch.nn.Module) -> int:
 
 
 def ratio_cell(num: list[float], den: list[float]) -> str:
-    q1, q2, q3 = quartiles([a / b for a, b in zip(num, den)])
+    q1, q2, q3 = quartiles([a / b for a, b in zip(num, den, strict=True)])
     return f"{q2:.3f} ({q1:.3f}–{q3:.3f})"
 
 
@@ -171,7 +171,7 @@ def maml_section(workload, clock) -> list[str]:
         agree = ""
         if anchor in grads and name != anchor:
             scale = max(g.abs().max().item() for g in grads[anchor])
-            diff = max((a - b).abs().max().item() for a, b in zip(grads[name], grads[anchor]))
+            diff = max((a - b).abs().max().item() for a, b in zip(grads[name], grads[anchor], strict=True))
             agree = f"{diff / scale:.1e}"
         rows.append([f"**{name}**" if name == anchor else name, f"{med * 1e3:.1f}",
                      f"{med / statistics.median(times[anchor]):.2f}" if anchor in times else "",

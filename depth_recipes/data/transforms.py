@@ -208,7 +208,7 @@ class RandomCrop(CenterCrop):
         tops = _draw(torch.randint, (n,), self.generator, device, args=(0, h - ch + 1)).tolist()
         lefts = _draw(torch.randint, (n,), self.generator, device, args=(0, w - cw + 1)).tolist()
         crops = [_crop({k: batch[k][i] for k in _DIMS if k in batch}, t, l, ch, cw)
-                 for i, (t, l) in enumerate(zip(tops, lefts))]
+                 for i, (t, l) in enumerate(zip(tops, lefts, strict=True))]
         return {**batch, **{k: torch.stack([c[k] for c in crops]) for k in crops[0]}}
 
 
