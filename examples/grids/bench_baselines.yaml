@@ -1,4 +1,4 @@
-# The supplement's baselines on the benchmark protocol (one encoder, as the issue allows): simple
+# The supplement's baselines on the benchmark protocol (one encoder: ResNet-18): simple
 # pretraining in its three (lr, weight decay) variants and gradient accumulation (settings 1 and 2,
 # 4 and 8 steps), each a first stage as long as the meta stage, beside DSL and meta_init.
 #
