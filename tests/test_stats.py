@@ -1,4 +1,7 @@
 import math
+import runpy
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,3 +79,18 @@ def test_percentage_metrics_change_in_points():
     c = paired_comparison([0.052, 0.050], [0.027, 0.029], metric="delta1")  # δ is stored as a fraction
     assert c.points and c.unit == "pp" and c.change() == pytest.approx(2.3)  # 2.7 % → 5.1 %: +2.3 points
     assert paired_comparison([5.2, 5.0], [2.7, 2.9], metric="abs_rel").change() == pytest.approx(100 * 2.3 / 2.8)
+
+
+def test_compare_grids_reproduces_the_results_page_from_the_archived_grid(capsys):
+    # examples/compare_grids.py on the committed Tables 2-3 grid gives docs/results.md's numbers.
+    root = Path(__file__).resolve().parents[1]
+    grid = root / "docs" / "grids" / "bench_tables23" / "results.csv"
+    argv = sys.argv
+    sys.argv = ["compare_grids.py", f"{grid}:meta_init", f"{grid}:dsl_matched"]
+    try:
+        runpy.run_path(str(root / "examples" / "compare_grids.py"), run_name="__main__")
+    finally:
+        sys.argv = argv
+    lines = {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()}
+    assert "+12.4 % [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["synthetic/nyu"]
+    assert "+12.4 % [+0.8, +24.5]" in (root / "docs" / "results.md").read_text()

@@ -1,0 +1,55 @@
+"""One method of one grid against one method of another, paired by seed (docs/results.md).
+
+A grid's own tables compare its methods with each other; this compares across grids, e.g. DSL
+from the ImageNet stand-in against DSL from random initialisation (same seeds: same data order)::
+
+    python examples/compare_grids.py docs/grids/bench_tables23_standin/results.csv:dsl \\
+                                     docs/grids/bench_tables23/results.csv:dsl [metric]
+
+Prints, per test set: both means ± std, the paired difference in % of the second (95 % bootstrap
+interval), the seeds where the first is worse, and the paired t and Wilcoxon p-values
+(unadjusted).
+"""
+
+from __future__ import annotations
+
+import csv
+import statistics
+import sys
+
+from depth_recipes.stats import paired_comparison
+
+
+def scores(spec: str, metric: str) -> dict[str, dict[int, float]]:
+    """``results.csv:method`` as {test set: {seed: value}}."""
+    path, method = spec.rsplit(":", 1)
+    with open(path, newline="") as file:
+        rows = [row for row in csv.DictReader(file) if row["method"] == method]
+    if not rows:
+        raise SystemExit(f"{path}: no rows of method {method!r}")
+    by_test: dict[str, dict[int, float]] = {}
+    for row in rows:
+        by_test.setdefault(row["test"], {})[int(row["seed"])] = float(row[metric])
+    return by_test
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) not in (2, 3):
+        raise SystemExit(__doc__)
+    metric = argv[2] if len(argv) == 3 else "abs_rel"
+    first, second = scores(argv[0], metric), scores(argv[1], metric)
+    for test, a in first.items():
+        b = second[test]
+        c = paired_comparison(a, b, metric=metric)
+        sign = -1 if metric.startswith("delta") else 1  # the δ accuracies: higher is better
+        worse = sum(sign * (a[seed] - b[seed]) > 0 for seed in a if seed in b)
+        p_t = "–" if c.p_t is None else f"{c.p_t:.2f}"
+        p_w = "–" if c.p_wilcoxon is None else f"{c.p_wilcoxon:.2f}"
+        print(f"{test}: {statistics.mean(a.values()):.3f} ± {statistics.stdev(a.values()):.3f} vs "
+              f"{statistics.mean(b.values()):.3f} ± {statistics.stdev(b.values()):.3f}; "
+              f"{c.change():+.1f} {c.unit} [{c.change(c.ci_low):+.1f}, {c.change(c.ci_high):+.1f}], "
+              f"worse {worse}/{c.n}, p_t {p_t}, p_w {p_w}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
