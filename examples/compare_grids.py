@@ -17,7 +17,7 @@ import csv
 import statistics
 import sys
 
-from depth_recipes.stats import paired_comparison
+from depth_recipes.ablate import compare_methods
 
 
 def scores(spec: str, metric: str) -> dict[str, dict[int, float]]:
@@ -38,18 +38,17 @@ def main(argv: list[str]) -> None:
         raise SystemExit(__doc__)
     metric = argv[2] if len(argv) == 3 else "abs_rel"
     first, second = scores(argv[0], metric), scores(argv[1], metric)
+    sign = -1 if metric.startswith("delta") else 1  # the δ accuracies: higher is better
     for test, a in first.items():
         b = second[test]
-        c = paired_comparison(a, b, metric=metric)
-        sign = -1 if metric.startswith("delta") else 1  # the δ accuracies: higher is better
+        comparison = compare_methods(a, b, metric)  # as the grids' own Δ cells (no Holm here)
+        c = comparison.stats
         worse = sum(sign * (a[seed] - b[seed]) > 0 for seed in a if seed in b)
         p_t = "–" if c.p_t is None else f"{c.p_t:.2f}"
         p_w = "–" if c.p_wilcoxon is None else f"{c.p_wilcoxon:.2f}"
         print(f"{test}: {statistics.mean(a.values()):.3f} ± {statistics.stdev(a.values()):.3f} vs "
               f"{statistics.mean(b.values()):.3f} ± {statistics.stdev(b.values()):.3f}; "
-              f"{c.change():+.1f} {c.unit} [{c.change(c.ci_low):+.1f}, {c.change(c.ci_high):+.1f}], "
-              f"worse {worse}/{c.n}, p_t {p_t}, p_w {p_w}")
-
+              f"{comparison}, worse {worse}/{c.n}, p_t {p_t}, p_w {p_w}")
 
 if __name__ == "__main__":
     main(sys.argv[1:])

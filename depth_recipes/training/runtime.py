@@ -63,7 +63,7 @@ def shutdown_distributed() -> None:
     aborts the process with SIGABRT.
     """
     global _joined_group
-    if _joined_group is not None and dist.is_initialized() and dist.group.WORLD is _joined_group:
+    if _joined_group is not None and dist.group.WORLD is _joined_group:  # WORLD is None once destroyed
         gc.collect()
         dist.destroy_process_group()
     _joined_group = None
