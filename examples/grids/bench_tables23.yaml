@@ -14,11 +14,11 @@ recipes:
   - {name: supervised, id: dsl, label: DSL}
   - {id: dsl_matched, label: "DSL, compute-matched", match: meta_init}
   - {name: meta_init, label: "+Meta (Algorithm 1)"}
-# ResNet-18 only. On this protocol no second encoder piloted so far learns to the gates: ConvNeXt-atto
-# (five settings), RegNetX-200MF and MobileNetV3-Large stay above 0.85x the constant on the
-# validation split's NYU (docs/results.md, "A second encoder"); cells of theirs would compare
-# constants. Add one here once a pilot (examples/pilot_bench.py --bench) clears the gates.
-encoders: [resnet18]
+# Two encoders: ResNet-18 and ResNet-34. The others piloted (ConvNeXt-atto in five settings,
+# RegNetX-200MF, MobileNetV3-Large) stay above 0.85x the constant on the validation split's NYU
+# (docs/results.md, "A second encoder"); cells of theirs would compare constants. ResNet-34 runs
+# the protocol as fixed for ResNet-18 (alpha included); its pilot: examples/pilot_bench.py --bench.
+encoders: [resnet18, resnet34]
 train: [synthetic/hm3d]
 test: [synthetic/hm3d, synthetic/va, synthetic/nyu, synthetic/replica]
 seeds: [0, 1, 2, 3, 4]
