@@ -8,10 +8,8 @@ recipes:
   - {name: supervised, id: dsl, label: DSL}
   - {id: dsl_matched, label: "DSL, compute-matched", match: meta_only}
   - {name: meta_only, label: "Meta-only"}
-# ResNet-18 only. On this protocol no second encoder piloted so far learns to the gates: ConvNeXt-atto
-# (five settings), RegNetX-200MF and MobileNetV3-Large stay above 0.85x the constant on the
-# validation split's NYU (docs/results.md, "A second encoder"); cells of theirs would compare
-# constants. Add one here once a pilot (examples/pilot_bench.py --bench) clears the gates.
+# ResNet-18 only, for machine time: the other encoder that learns on this protocol, ResNet-34
+# (docs/results.md, "A second encoder"), is in bench_tables23.yaml, which the paper asks of two.
 encoders: [resnet18]
 train: [synthetic/replica, synthetic/hm3d]
 test: [synthetic/va, synthetic/nyu]

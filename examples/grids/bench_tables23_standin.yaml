@@ -10,10 +10,9 @@ recipes:
   - {name: supervised, id: dsl, label: DSL}
   - {id: dsl_matched, label: "DSL, compute-matched", match: meta_init}
   - {name: meta_init, label: "+Meta (Algorithm 1)"}
-# ResNet-18 only. On this protocol no second encoder piloted so far learns to the gates: ConvNeXt-atto
-# (five settings), RegNetX-200MF and MobileNetV3-Large stay above 0.85x the constant on the
-# validation split's NYU (docs/results.md, "A second encoder"); cells of theirs would compare
-# constants. Add one here once a pilot (examples/pilot_bench.py --bench) clears the gates.
+# ResNet-18 only, for machine time: the other encoder that learns on this protocol, ResNet-34
+# (docs/results.md, "A second encoder"), is in bench_tables23.yaml from random initialisation; a
+# grid of its own stand-in would add `depth-recipes pretrain-encoder --encoder resnet34` and 15 cells.
 encoders: [resnet18]
 train: [synthetic/hm3d]
 test: [synthetic/hm3d, synthetic/va, synthetic/nyu, synthetic/replica]
