@@ -6,9 +6,9 @@ from the ImageNet stand-in against DSL from random initialisation (same seeds: s
     python examples/compare_grids.py docs/grids/bench_tables23_standin/results.csv:dsl \\
                                      docs/grids/bench_tables23/results.csv:dsl [metric]
 
-Prints, per test set: both means ± std, the paired difference in % of the second (95 % bootstrap
-interval), the seeds where the first is worse, and the paired t and Wilcoxon p-values
-(unadjusted).
+Prints, per encoder and test set the two grids share: both means ± std, the paired difference
+in % of the second (95 % bootstrap interval), the seeds where the first is worse, and the paired
+t and Wilcoxon p-values (unadjusted).
 """
 
 from __future__ import annotations
@@ -20,17 +20,17 @@ import sys
 from depth_recipes.ablate import compare_methods
 
 
-def scores(spec: str, metric: str) -> dict[str, dict[int, float]]:
-    """``results.csv:method`` as {test set: {seed: value}}."""
+def scores(spec: str, metric: str) -> dict[tuple[str, str], dict[int, float]]:
+    """``results.csv:method`` as {(encoder, test set): {seed: value}}."""
     path, method = spec.rsplit(":", 1)
     with open(path, newline="") as file:
         rows = [row for row in csv.DictReader(file) if row["method"] == method]
     if not rows:
         raise SystemExit(f"{path}: no rows of method {method!r}")
-    by_test: dict[str, dict[int, float]] = {}
+    by_key: dict[tuple[str, str], dict[int, float]] = {}
     for row in rows:
-        by_test.setdefault(row["test"], {})[int(row["seed"])] = float(row[metric])
-    return by_test
+        by_key.setdefault((row["encoder"], row["test"]), {})[int(row["seed"])] = float(row[metric])
+    return by_key
 
 
 def main(argv: list[str]) -> None:
@@ -39,14 +39,17 @@ def main(argv: list[str]) -> None:
     metric = argv[2] if len(argv) == 3 else "abs_rel"
     first, second = scores(argv[0], metric), scores(argv[1], metric)
     sign = -1 if metric.startswith("delta") else 1  # the δ accuracies: higher is better
-    for test, a in first.items():
-        b = second[test]
+    shared = [key for key in first if key in second]
+    if not shared:
+        raise SystemExit(f"{argv[0]} and {argv[1]} share no (encoder, test set)")
+    for key in shared:
+        a, b = first[key], second[key]
         comparison = compare_methods(a, b, metric)  # as the grids' own Δ cells (no Holm here)
         c = comparison.stats
         worse = sum(sign * (a[seed] - b[seed]) > 0 for seed in a if seed in b)
         p_t = "–" if c.p_t is None else f"{c.p_t:.2f}"
         p_w = "–" if c.p_wilcoxon is None else f"{c.p_wilcoxon:.2f}"
-        print(f"{test}: {statistics.mean(a.values()):.3f} ± {statistics.stdev(a.values()):.3f} vs "
+        print(f"{key[0]}, {key[1]}: {statistics.mean(a.values()):.3f} ± {statistics.stdev(a.values()):.3f} vs "
               f"{statistics.mean(b.values()):.3f} ± {statistics.stdev(b.values()):.3f}; "
               f"{comparison}, worse {worse}/{c.n}, p_t {p_t}, p_w {p_w}")
 

@@ -92,5 +92,5 @@ def test_compare_grids_reproduces_the_results_page_from_the_archived_grid(capsys
     finally:
         sys.argv = argv
     lines = {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()}
-    assert "+12.4% [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["synthetic/nyu"]
+    assert "+12.4% [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["resnet18, synthetic/nyu"]
     assert "+12.4 % [+0.8, +24.5]" in (root / "docs" / "results.md").read_text()
