@@ -127,6 +127,33 @@ def test_supervised_stage_fuses_adam_and_follows_the_unfused_reference(optimizer
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("poison, finite", [(float("nan"), False), (float("inf"), False), (3e30, True)])
+def test_supervised_stage_checks_every_gradient_not_only_the_loss(poison, finite):
+    """A finite loss whose gradient has one NaN or inf element raises with the weights untouched;
+    a huge finite gradient (its squared norm overflows float32) is still taken."""
+    from depth_recipes.training.stages import DivergedError
+
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    weight = model[2].weight
+    weight.register_hook(lambda grad: grad.index_fill(1, torch.tensor([5]), poison))
+
+    def loss(net, batch):
+        return torch.nn.functional.mse_loss(net(batch["x"]), batch["y"])
+
+    runner = SupervisedStage(Stage("train", "supervised", 1, StageConfig(optimizer="sgd", lr=1e-31, batch_size=4)),
+                             model, loss, updates=1, seed=0)
+    before = [p.detach().clone() for p in model.parameters()]
+    batches = [{"x": torch.randn(4, 3), "y": torch.randn(4, 1)}]
+    if finite:
+        assert len(list(runner.updates(model, batches))) == 1
+        assert not torch.equal(weight, before[2])  # the step was taken
+    else:
+        with pytest.raises(DivergedError, match="non-finite"):
+            list(runner.updates(model, batches))
+        assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before, strict=True))
+
+
 def test_stage_kinds_are_checked():
     with pytest.raises(ValueError, match="Invalid stage kind: 'maml' \\(valid: supervised, reptile, fomaml\\)"):
         Stage("meta", "maml", 1, MetaConfig())
