@@ -1,6 +1,9 @@
 # The supplement's baselines on the benchmark protocol (one encoder: ResNet-18): simple
 # pretraining in its three (lr, weight decay) variants and gradient accumulation (settings 1 and 2,
-# 4 and 8 steps), each a first stage as long as the meta stage, beside DSL and meta_init.
+# 4 and 8 steps), each a first stage as long as the meta stage, beside DSL and meta_init. Its test
+# sets are the random-init Tables 2-3 grid's, so its DSL, compute-matched DSL and meta_init cells
+# are that grid's ResNet-18 cells (the same configs): copy them into OUT/cells and only the
+# baselines' 35 cells train.
 #
 #   depth-recipes ablate examples/grids/bench_baselines.yaml --out docs/grids/bench_baselines --workers 2
 name: "Supplement (bench protocol): pretraining and gradient accumulation baselines"
@@ -21,7 +24,7 @@ recipes:
   - {name: meta_init, label: "+Meta (Algorithm 1)"}
 encoders: [resnet18]
 train: [synthetic/hm3d]
-test: [synthetic/hm3d, synthetic/nyu]
+test: [synthetic/hm3d, synthetic/va, synthetic/nyu, synthetic/replica]
 seeds: [0, 1, 2, 3, 4]
 error_variance: true
 compare:
