@@ -164,6 +164,18 @@ def test_example_grids_parse():
     assert len([m for m in baselines if m.startswith("pretrain-")]) == 3
 
 
+def test_bench_grids_that_copy_tables23_cells_have_their_configs():
+    # bench_fig4 and bench_baselines reuse bench_tables23's ResNet-18 cells (docs/results.md): a copied
+    # cell counts as finished only if the grid resolves it to the same config.
+    tables23 = {cell.name: cell for cell in load_grid(ROOT / "examples" / "grids" / "bench_tables23.yaml").cells}
+    for grid_name, shared in (("bench_fig4", 10), ("bench_baselines", 15)):
+        cells = [cell for cell in load_grid(ROOT / "examples" / "grids" / f"{grid_name}.yaml").cells
+                 if cell.name in tables23]
+        assert len(cells) == shared, grid_name
+        for cell in cells:
+            assert config_to_yaml(cell.recipe().config) == config_to_yaml(tables23[cell.name].recipe().config)
+
+
 def test_load_grid_file_errors(tmp_path):
     with pytest.raises(GridError, match="Grid file not found"):
         load_grid(tmp_path / "missing.yaml")
