@@ -11,6 +11,8 @@ centred away from zero. For each comparison this module gives
 * the paired t-test's p-value and, as a check that does not assume normality, the Wilcoxon
   signed-rank test's (with 5 pairs its smallest two-sided p is 0.0625: it cannot reach 0.05),
 * the effect size d_z = mean / sd of the differences,
+* the smallest difference the paired t-test would detect with a given power at this n and this
+  spread (:meth:`PairedComparison.detectable`): what a "no difference shown" can rule out,
 
 and :func:`holm` adjusts a table's p-values for multiplicity (Holm's step-down method, which
 controls the family-wise error rate). With no spread in the differences (all seeds agree
@@ -44,6 +46,7 @@ class PairedComparison:
     p_wilcoxon: float | None
     effect_size: float | None  # d_z; None when the differences have no spread
     points: bool = False  # the metric is a percentage: changes are in percentage points
+    spread: float = 0.0  # standard deviation of the paired differences (ddof = 1)
 
     def change(self, value: float | None = None) -> float:
         """``value`` (default: the mean difference) as a change: % of the baseline, or percentage
@@ -60,6 +63,36 @@ class PairedComparison:
     def excludes_zero(self) -> bool:
         """The confidence interval lies on one side of zero."""
         return self.ci_low > 0 or self.ci_high < 0
+
+    def detectable(self, power: float = 0.8, alpha: float = 0.05) -> float | None:
+        """The smallest true mean difference (in the metric's units, like ``mean_diff``) that a
+        two-sided paired t-test at level ``alpha`` detects with probability ``power``, for ``n``
+        pairs whose differences spread as these did (the noncentral t distribution). ``None``
+        where no test is defined (n < 2 or no spread). ``change(c.detectable())`` gives it in %.
+
+        >>> c = paired_comparison([0.30, 0.28, 0.33, 0.31, 0.29], [0.33, 0.30, 0.34, 0.35, 0.30])
+        >>> round(c.detectable() / c.spread, 2)  # 5 pairs: d_z = 1.68
+        1.68
+        """
+        if not 0 < alpha < 1:
+            raise ValueError(f"Invalid alpha: {alpha}")
+        if not alpha < power < 1:  # with no difference at all the test already fires with probability alpha
+            raise ValueError(f"Invalid power: {power} (must lie between alpha = {alpha} and 1)")
+        if self.n < 2 or self.effect_size is None:
+            return None
+        from scipy import optimize, stats
+
+        df, critical = self.n - 1, float(stats.t.ppf(1 - alpha / 2, self.n - 1))
+
+        def shortfall(d_z: float) -> float:
+            shift = d_z * math.sqrt(self.n)
+            lower = float(stats.nct.sf(critical, df, -shift))  # the wrong-sign tail; NaN when negligible
+            return float(stats.nct.sf(critical, df, shift)) + (0.0 if math.isnan(lower) else lower) - power
+
+        high = 1.0
+        while shortfall(high) < 0:
+            high *= 2
+        return optimize.brentq(shortfall, 0.0, high) * self.spread
 
 
 def _pairs(method: Mapping | Sequence, baseline: Mapping | Sequence) -> tuple[np.ndarray, np.ndarray]:
@@ -112,7 +145,8 @@ def paired_comparison(method: Mapping | Sequence, baseline: Mapping | Sequence, 
     else:  # one pair, or every seed the same difference: no interval, no test
         low = high = mean
         p_t = p_w = effect = None
-    return PairedComparison(n, mean, low, high, float(b.mean()), p_t, p_w, effect, metric in PERCENT_METRICS)
+    return PairedComparison(n, mean, low, high, float(b.mean()), p_t, p_w, effect, metric in PERCENT_METRICS,
+                            spread)
 
 
 def holm(pvalues: Sequence[float | None]) -> list[float | None]:

@@ -7,8 +7,9 @@ from the ImageNet stand-in against DSL from random initialisation (same seeds: s
                                      docs/grids/bench_tables23/results.csv:dsl [metric]
 
 Prints, per encoder and test set the two grids share: both means ± std, the paired difference
-in % of the second (95 % bootstrap interval), the seeds where the first is worse, and the paired
-t and Wilcoxon p-values (unadjusted).
+in % of the second (95 % bootstrap interval), the seeds where the first is worse, the paired
+t and Wilcoxon p-values (unadjusted), and the smallest difference the paired t-test would detect
+with 80 % power at this spread and number of seeds (α = 0.05).
 """
 
 from __future__ import annotations
@@ -49,9 +50,11 @@ def main(argv: list[str]) -> None:
         worse = sum(sign * (a[seed] - b[seed]) > 0 for seed in a if seed in b)
         p_t = "–" if c.p_t is None else f"{c.p_t:.2f}"
         p_w = "–" if c.p_wilcoxon is None else f"{c.p_wilcoxon:.2f}"
+        detectable = c.detectable()
+        power = "–" if detectable is None else f"±{c.change(detectable):.1f}{c.unit}"
         print(f"{key[0]}, {key[1]}: {statistics.mean(a.values()):.3f} ± {statistics.stdev(a.values()):.3f} vs "
               f"{statistics.mean(b.values()):.3f} ± {statistics.stdev(b.values()):.3f}; "
-              f"{comparison}, worse {worse}/{c.n}, p_t {p_t}, p_w {p_w}")
+              f"{comparison}, worse {worse}/{c.n}, p_t {p_t}, p_w {p_w}, 80 % power at {power}")
 
 if __name__ == "__main__":
     main(sys.argv[1:])

@@ -93,4 +93,32 @@ def test_compare_grids_reproduces_the_results_page_from_the_archived_grid(capsys
         sys.argv = argv
     lines = {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()}
     assert "+12.4% [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["resnet18, synthetic/nyu"]
-    assert "+12.4 % [+0.8, +24.5]" in (root / "docs" / "results.md").read_text()
+    assert "80 % power at ±25.5%" in lines["resnet18, synthetic/nyu"]  # the page's "25–34 %"
+    page = (root / "docs" / "results.md").read_text()
+    assert "+12.4 % [+0.8, +24.5]" in page and "25–34 % (against the matched DSL)" in page
+
+
+@pytest.mark.parametrize(("n", "power"), [(3, 0.8), (5, 0.8), (5, 0.5), (12, 0.9)])
+def test_detectable_difference_is_detected_with_the_stated_power(n, power):
+    # Simulate the paired t-test at the returned difference, with the observed spread as the truth.
+    from scipy import stats
+
+    c = paired_comparison(np.linspace(0.3, 0.4, n) ** 2, np.linspace(0.3, 0.4, n))
+    shift = c.detectable(power)
+    rng = np.random.default_rng(0)
+    diffs = rng.normal(shift, c.spread, size=(20_000, n))
+    hits = stats.ttest_1samp(diffs, 0.0, axis=1).pvalue < 0.05
+    assert hits.mean() == pytest.approx(power, abs=0.015)
+
+
+def test_detectable_difference_shrinks_with_seeds_and_needs_a_spread():
+    spread = [0.01, -0.02, 0.03, 0.0, 0.015, -0.005]
+    base = [0.3] * 6
+    few, many = (paired_comparison(np.add(base[:k], spread[:k]), base[:k]) for k in (3, 6))
+    assert few.spread == pytest.approx(np.std(spread[:3], ddof=1))
+    assert many.detectable() / many.spread < few.detectable() / few.spread
+    assert paired_comparison([0.3, 0.4], [0.4, 0.5]).detectable() is None  # no spread: no test
+    with pytest.raises(ValueError, match="Invalid power"):
+        few.detectable(power=0.04)
+    with pytest.raises(ValueError, match="Invalid alpha"):
+        few.detectable(alpha=1.0)
