@@ -82,7 +82,8 @@ class PairedComparison:
             return None
         from scipy import optimize, stats
 
-        df, critical = self.n - 1, float(stats.t.ppf(1 - alpha / 2, self.n - 1))
+        df = self.n - 1
+        critical = float(stats.t.ppf(1 - alpha / 2, df))
 
         def shortfall(d_z: float) -> float:
             shift = d_z * math.sqrt(self.n)
