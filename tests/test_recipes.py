@@ -177,6 +177,16 @@ def test_same_config_and_seed_give_bit_identical_weights(tiny_run, tmp_path):
     assert not same_weights(tiny_run("meta_init"), tmp_path / "c")
 
 
+@pytest.mark.slow
+def test_testing_does_not_touch_training(tiny_run, tmp_path):
+    # Grids share cells whose configs differ only in their test sets (bench_baselines copies
+    # Tables 2-3's); that is sound only if building and scoring other test sets, at the end or
+    # during training, leaves the trained weights alone.
+    run("meta_init", tmp_path / "more", eval_every=1, **{"data.test": ["synthetic/nyu", "synthetic/va"]})
+    assert any(r["stage"] == "eval" for r in RunFolder(tmp_path / "more").read_metrics())
+    assert same_weights(tiny_run("meta_init"), tmp_path / "more")
+
+
 def test_finished_folder_trains_nothing(tiny_run):
     folder = tiny_run("supervised")
     first = json.loads((folder / "results.json").read_text())
