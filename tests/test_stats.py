@@ -81,21 +81,43 @@ def test_percentage_metrics_change_in_points():
     assert paired_comparison([5.2, 5.0], [2.7, 2.9], metric="abs_rel").change() == pytest.approx(100 * 2.3 / 2.8)
 
 
-def test_compare_grids_reproduces_the_results_page_from_the_archived_grid(capsys):
-    # examples/compare_grids.py on the committed Tables 2-3 grid gives docs/results.md's numbers.
-    root = Path(__file__).resolve().parents[1]
-    grid = root / "docs" / "grids" / "bench_tables23" / "results.csv"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def compare_grids(capsys, *args: str) -> dict[str, str]:
+    """examples/compare_grids.py's printed lines, by their "encoder, train → test" head."""
     argv = sys.argv
-    sys.argv = ["compare_grids.py", f"{grid}:meta_init", f"{grid}:dsl_matched"]
+    sys.argv = ["compare_grids.py", *args]
     try:
-        runpy.run_path(str(root / "examples" / "compare_grids.py"), run_name="__main__")
+        runpy.run_path(str(ROOT / "examples" / "compare_grids.py"), run_name="__main__")
     finally:
         sys.argv = argv
-    lines = {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()}
-    assert "+12.4% [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["resnet18, synthetic/nyu"]
-    assert "80 % power at ±25.5%" in lines["resnet18, synthetic/nyu"]  # the page's "25–34 %"
-    page = (root / "docs" / "results.md").read_text()
+    return {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()}
+
+
+def test_compare_grids_reproduces_the_results_page_from_the_archived_grid(capsys):
+    # examples/compare_grids.py on the committed Tables 2-3 grid gives docs/results.md's numbers.
+    grid = ROOT / "docs" / "grids" / "bench_tables23" / "results.csv"
+    lines = compare_grids(capsys, f"{grid}:meta_init", f"{grid}:dsl_matched")
+    assert "+12.4% [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["resnet18, synthetic/hm3d → synthetic/nyu"]
+    assert "80 % power at ±25.5%" in lines["resnet18, synthetic/hm3d → synthetic/nyu"]  # the page's "25–34 %"
+    page = (ROOT / "docs" / "results.md").read_text()
     assert "+12.4 % [+0.8, +24.5]" in page and "25–34 % (against the matched DSL)" in page
+
+
+def test_compare_grids_pairs_within_a_train_set_and_over_shared_seeds(capsys, tmp_path):
+    # Table 1's grid trains on two sets: their rows of one seed must not overwrite each other.
+    grid = tmp_path / "results.csv"
+    rows = [("a", "replica", 0, 0.30), ("a", "replica", 1, 0.32), ("a", "hm3d", 0, 0.50),
+            ("b", "replica", 0, 0.20), ("b", "replica", 1, 0.24), ("b", "hm3d", 0, 0.40), ("b", "hm3d", 1, 0.4)]
+    grid.write_text("method,encoder,train,test,seed,abs_rel\n"
+                    + "".join(f"{m},r18,{t},va,{s},{v}\n" for m, t, s, v in rows))
+    lines = compare_grids(capsys, f"{grid}:a", f"{grid}:b")
+    assert lines["r18, replica → va"].startswith("r18, replica → va: 0.310 ± 0.014 vs 0.220 ± 0.028; +40.9%")
+    assert "0.500 vs 0.400; +25.0% (n=1), worse 1/1" in lines["r18, hm3d → va"]  # b's seed 1 unpaired
+    grid.write_text(grid.read_text() + "a,r18,hm3d,va,0,0.6\n")
+    with pytest.raises(SystemExit, match="two rows for r18, hm3d → va, seed 0"):
+        compare_grids(capsys, f"{grid}:a", f"{grid}:b")
 
 
 @pytest.mark.parametrize(("n", "power"), [(3, 0.8), (5, 0.8), (5, 0.5), (12, 0.9)])
