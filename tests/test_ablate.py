@@ -472,6 +472,21 @@ def test_table_comparisons_are_paired_by_seed_and_holm_adjusted():
     assert table.rows[-1][0] == "constant prediction (training median)" and table.rows[-1][2] == "0.800"
 
 
+@pytest.mark.parametrize(("seeds", "verdict"), [
+    (1, "from 1 pair(s): no interval, so no conclusion."),
+    (2, "from 2 pairs: too few for the interval to mean much, so no conclusion."),
+    (3, "over 3 paired seeds; AbsRel is lower, and the difference survives Holm's adjustment"),
+    (5, "over 5 paired seeds; AbsRel is lower, and the difference survives Holm's adjustment")])
+def test_summaries_draw_no_conclusion_from_one_or_two_pairs(seeds, verdict):
+    from depth_recipes.ablate.tables import ablation_table, summarize
+
+    base = {s: {"abs_rel": 0.40 + 0.05 * s} for s in range(seeds)}
+    treated = {s: {"abs_rel": base[s]["abs_rel"] * (0.9 + 0.01 * (s % 2))} for s in range(seeds)}
+    metrics = (("abs_rel", "AbsRel", 1.0),)
+    _, cells = ablation_table({"dsl": base, "meta": treated}, [("meta", "dsl")], metrics)
+    assert verdict in summarize("meta vs dsl", cells["meta vs dsl"], metrics)
+
+
 @pytest.mark.slow
 def test_an_archived_grid_counts_as_finished_and_rebuilds_its_tables(ran, tmp_path):
     """The small files of finished cells (no weights) are enough: another machine rebuilds the

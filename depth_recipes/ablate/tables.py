@@ -19,6 +19,7 @@ __all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_
            "COMPARISON_NOTE"]
 
 ALPHA = 0.05
+MIN_PAIRS = 3  # the fewest paired seeds a summary draws a conclusion from
 # What the Δ cells mean, for the tables' captions (it changes with compare_methods).
 COMPARISON_NOTE = ("Δ: the treated row's mean paired difference from the baseline over the seeds both ran (a seed's "
                    "runs share initialisation and data order), in % of the baseline's mean (δ columns: in "
@@ -104,6 +105,8 @@ def summarize(label: str, comparisons: Sequence[Comparison], metrics: Sequence[t
     c = cell.stats
     if c.n < 2 or c.p_t is None:
         return f"{label}: AbsRel {cell} from {c.n} pair(s): no interval, so no conclusion."
+    if c.n < MIN_PAIRS:  # two pairs' bootstrap interval is only the span of their two differences
+        return f"{label}: AbsRel {cell} from {c.n} pairs: too few for the interval to mean much, so no conclusion."
     if cell.significant:
         word = "lower" if c.mean_diff < 0 else "higher"
         verdict = f"AbsRel is {word}, and the difference survives Holm's adjustment (p = {cell.p_holm:.3f})"
