@@ -83,7 +83,8 @@ def _meta_activity(rows: list[dict]) -> tuple[float, float, int]:
 def _gate_line(results: dict, constants: dict, zero_shot: list[str]) -> str:
     ratios = {(label, test): results[label][test]["abs_rel"] / constants[test]["abs_rel"]
               for label in results for test in zero_shot}
-    failed = [f"{label} on {test} ({ratio:.2f}×)" for (label, test), ratio in ratios.items() if ratio > DEMO_GATE]
+    # Three decimals: a ratio of 0.904 must not print as a failing "0.90×".
+    failed = [f"{label} on {test} ({ratio:.3f}×)" for (label, test), ratio in ratios.items() if ratio > DEMO_GATE]
     worst = max(ratios.values())
     if failed:
         return (f"Learning gate FAILED: zero-shot AbsRel above {DEMO_GATE}× the constant prediction's for "
@@ -158,7 +159,8 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
            table) for heading, table in tables],
         ("Verdict", f"{verdict} {gate} {activity}", None),
         ("Training loss", "meta stage: mean loss of the L inner steps per meta-iteration; DSL and the compute-matched "
-         "DSL share seed and data order, so their curves coincide until DSL ends (dashed: the later-drawn run)",
+         "DSL share seed and data order, so their curves start together and part as DSL's shorter cosine "
+         "schedule decays sooner (dashed: the later-drawn run)",
          loss_curves_figure(curves)),
         *panel_sections,
     ])

@@ -106,8 +106,8 @@ def _png(figure) -> str:
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
-# Line styles cycle with the colours, so that curves which coincide (DSL under its compute-matched
-# twin until DSL ends) stay distinguishable.
+# Line styles cycle with the colours, so that curves which overlap (DSL beside its compute-matched
+# twin: same seed and data order, schedules that part slowly) stay distinguishable.
 LINE_STYLES = ("-", "--", ":", "-.")
 
 

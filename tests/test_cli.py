@@ -11,7 +11,7 @@ from plyfile import PlyData
 
 import depth_recipes.cli
 from depth_recipes.cli import main
-from depth_recipes.demo import run_demo
+from depth_recipes.demo import _gate_line, run_demo
 
 from .tiny import TINY
 
@@ -145,6 +145,16 @@ def test_demo_writes_tables_and_a_self_contained_report(tmp_path):
     assert run_demo(tmp_path, overrides=tiny, panels=2) == summary  # a rerun reuses the runs
     assert (cells["meta_init"] / "model.safetensors").stat().st_mtime_ns == mtime
 
+
+
+def test_demo_gate_line_names_each_failure_and_does_not_round_it_onto_the_gate():
+    constants = {"va": {"abs_rel": 0.4}, "nyu": {"abs_rel": 0.4}}
+    results = {"DSL": {"va": {"abs_rel": 0.30}, "nyu": {"abs_rel": 0.34}},
+               "+Meta": {"va": {"abs_rel": 0.32}, "nyu": {"abs_rel": 0.3616}}}  # 0.75, 0.85, 0.80, 0.904
+    line = _gate_line(results, constants, ["va", "nyu"])
+    assert line.startswith("Learning gate FAILED") and "+Meta on nyu (0.904×)" in line and "DSL on" not in line
+    results["+Meta"]["nyu"]["abs_rel"] = 0.36  # 0.900: at the gate passes
+    assert _gate_line(results, constants, ["va", "nyu"]).startswith("Learning gate passed")
 
 def test_unexpected_errors_raise_with_their_traceback(monkeypatch):
     def broken():
