@@ -146,7 +146,6 @@ def test_demo_writes_tables_and_a_self_contained_report(tmp_path):
     assert (cells["meta_init"] / "model.safetensors").stat().st_mtime_ns == mtime
 
 
-
 def test_demo_gate_line_names_each_failure_and_does_not_round_it_onto_the_gate():
     constants = {"va": {"abs_rel": 0.4}, "nyu": {"abs_rel": 0.4}}
     results = {"DSL": {"va": {"abs_rel": 0.30}, "nyu": {"abs_rel": 0.34}},
@@ -155,6 +154,7 @@ def test_demo_gate_line_names_each_failure_and_does_not_round_it_onto_the_gate()
     assert line.startswith("Learning gate FAILED") and "+Meta on nyu (0.904×)" in line and "DSL on" not in line
     results["+Meta"]["nyu"]["abs_rel"] = 0.36  # 0.900: at the gate passes
     assert _gate_line(results, constants, ["va", "nyu"]).startswith("Learning gate passed")
+
 
 def test_unexpected_errors_raise_with_their_traceback(monkeypatch):
     def broken():
