@@ -186,6 +186,21 @@ def test_stale_temporaries_are_removed_under_the_lock(finished, tmp_path):
     assert not stale.exists()
 
 
+def test_each_process_that_trains_the_folder_is_recorded(finished, tmp_path):
+    (first,) = finished[0].read_machines()
+    assert first["resumed"] is False and first["cpu"] and first["threads"] >= 1 and first["device"] == "cpu"
+    assert first["torch"] == torch.__version__ and first["gpu"] is None and first["time"].endswith("Z")
+    folder = copy(finished[0], tmp_path / "resumed", "results.json", "model.safetensors")
+    run(folder.path)  # resumes from the final checkpoint: a second process, recorded
+    assert [row["resumed"] for row in folder.read_machines()] == [False, True]
+    run(folder.path)  # finished: nothing trains, nothing is recorded
+    assert len(folder.read_machines()) == 2
+    folder.machine.write_text('{"host"\n')
+    with pytest.raises(DamagedFileError, match="machine.jsonl cannot be read"):
+        folder.read_machines()
+    assert RunFolder(tmp_path / "never-trained").read_machines() == []
+
+
 def test_files_follow_the_umask(finished):
     mask = os.umask(0o022)
     os.umask(mask)

@@ -7,9 +7,12 @@
   (``None`` at a stage boundary), the RNG states, the position in the data, the rows of
   metrics.jsonl it was written after, the resolved config and a digest of all of it;
 * ``model.safetensors`` (its metadata: the resolved config and a digest of the tensors) and
-  ``results.json`` when the run is finished.
+  ``results.json`` when the run is finished;
+* ``machine.jsonl``: a row per process that trained the folder (a start or a resume): time, host,
+  CPU, threads, device, versions (``runtime.machine_info``), since a seed fixes the trajectory
+  only on one kind of host.
 
-Every file but metrics.jsonl (appended and fsynced) is written atomically
+Every file but the two .jsonl (appended and fsynced) is written atomically
 (``depth_recipes.files``); what is read back is verified (:meth:`RunFolder.load_checkpoint`,
 :meth:`RunFolder.verify_finished`, :meth:`RunFolder.read_metrics`). One process at a time
 trains a folder (:meth:`RunFolder.lock`).
@@ -101,6 +104,15 @@ def _first_line(error: BaseException) -> str:
     return (lines[0] if lines else type(error).__name__)[:120]
 
 
+def _append_rows(path: Path, rows: list[dict]) -> None:
+    """Append JSON rows (strict JSON: a non-finite value as null) and fsync them."""
+    if rows:
+        with open(path, "a") as f:
+            f.writelines(json.dumps(_finite(r), allow_nan=False) + "\n" for r in rows)
+            f.flush()
+            os.fsync(f.fileno())
+
+
 class RunFolder:
     def __init__(self, path: str | os.PathLike) -> None:
         if not os.fspath(path).strip():  # Path("") is the current directory
@@ -111,6 +123,7 @@ class RunFolder:
         self.checkpoint = self.path / "checkpoint.pt"
         self.results = self.path / "results.json"
         self.weights = self.path / "model.safetensors"
+        self.machine = self.path / "machine.jsonl"
 
     @property
     def finished(self) -> bool:
@@ -210,11 +223,7 @@ class RunFolder:
 
     def append_metrics(self, rows: list[dict]) -> int:
         """Append ``rows`` durably; the rows in the file."""
-        if rows:
-            with open(self.metrics, "a") as f:
-                f.writelines(json.dumps(_finite(r), allow_nan=False) + "\n" for r in rows)
-                f.flush()
-                os.fsync(f.fileno())
+        _append_rows(self.metrics, rows)
         return len(self.read_metrics())
 
     def truncate_metrics(self, lines: int) -> None:
@@ -227,6 +236,21 @@ class RunFolder:
                                  "or delete the folder to train again")
         atomic_write_text(self.metrics, "".join(json.dumps(_finite(r), allow_nan=False) + "\n"
                                                 for r in rows[:lines]))
+
+    # ---- machine.jsonl ------------------------------------------------------------------------
+    def record_machine(self, row: dict) -> None:
+        """Append the row of a process that trains this folder (``runtime.machine_info``)."""
+        _append_rows(self.machine, [row])
+
+    def read_machines(self) -> list[dict]:
+        """The rows of machine.jsonl, oldest first (none for a folder trained before it existed)."""
+        if not self.machine.is_file():
+            return []
+        try:
+            return [json.loads(line) for line in self.machine.read_text().splitlines() if line.strip()]
+        except (OSError, json.JSONDecodeError) as error:
+            raise DamagedFileError(f"{self.machine} cannot be read ({_first_line(error)}); the file is damaged") \
+                from None
 
     # ---- checkpoint, weights, results ---------------------------------------------------------
     def load_checkpoint(self) -> dict[str, Any] | None:

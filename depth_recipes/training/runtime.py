@@ -1,10 +1,13 @@
-"""Where and how a run executes: the device, torch.distributed, seeds and progress bars."""
+"""Where and how a run executes: the device, torch.distributed, seeds, progress bars and the
+machine a run is recorded as having trained on."""
 
 from __future__ import annotations
 
 import gc
 import os
+import platform
 import random
+import time
 import zlib
 from typing import Any
 
@@ -12,10 +15,12 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+import reptile_opt
+
 from ..recipes.config import ConfigError
 
 __all__ = ["resolve_device", "init_distributed", "shutdown_distributed", "seed_of", "seed_everything",
-           "bars_disabled"]
+           "bars_disabled", "machine_info"]
 
 
 def resolve_device(name: str) -> torch.device:
@@ -88,3 +93,29 @@ def bars_disabled(progress: bool | None) -> bool | None:
     """tqdm's ``disable`` for a ``progress`` flag: ``None`` (the default) hides bars when stderr
     is not a terminal."""
     return None if progress is None else not progress
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info(device: torch.device) -> dict[str, Any]:
+    """Where a process trains: host, CPU, threads, accelerator and versions, with the time.
+
+    A seed fixes a run's trajectory only on one kind of host (kernels round differently across
+    CPUs and builds), so a run folder records each process that trained it (machine.jsonl)."""
+    return {
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "host": platform.node(), "cpu": _cpu_model(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
+        "device": str(device), "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+        "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
+        "reptile_opt": reptile_opt.__version__,
+    }

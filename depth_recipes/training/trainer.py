@@ -31,7 +31,7 @@ from ..recipes.stage import Stage
 from .data import EpochOrder, create_train_dataset, epoch_loader, median_depth
 from .loggers import MetricsLogger
 from .run_folder import DamagedFileError, RunFolder
-from .runtime import bars_disabled, init_distributed, resolve_device, seed_everything, seed_of
+from .runtime import bars_disabled, init_distributed, machine_info, resolve_device, seed_everything, seed_of
 from .stages import StageRunner, stage_runner
 
 __all__ = ["Trainer", "build_model", "Evaluate"]
@@ -153,6 +153,7 @@ class Trainer:
         self._dry_run(model)
         if self.rank == 0:
             self.run.write_config(self.config)
+            self.run.record_machine({**machine_info(self.device), "resumed": checkpoint is not None})
         self._claimed = True
         position = _position(0)
         if checkpoint is not None:
