@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from depth_recipes.ablate import (
@@ -34,6 +35,7 @@ from depth_recipes.ablate import (
 from depth_recipes.cli import main
 from depth_recipes.recipes import compute_matched_overrides, create_recipe
 from depth_recipes.recipes.config import config_to_yaml
+from depth_recipes.training.runtime import machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -371,6 +373,8 @@ def test_tables_md(ran):
     assert text.count("| constant prediction (training median) |") == 2
     assert text.count("* meta_init vs supervised: AbsRel ") == 2 and "Learning gate (intra-dataset" in text
     assert "4 of 5 cells finished; seeds [0, 1, 7]" in text
+    host = machine_info(torch.device("cpu"))
+    assert f"Hosts (the cells' machine.jsonl): {host['cpu']}, {host['cores']} cores: 4 cells." in text
 
 
 @pytest.mark.slow
@@ -390,8 +394,14 @@ def test_cli_ablate_exit_status_and_collect(ran, tmp_path, capsys):
     grid_file = tmp_path / "grid.yaml"
     grid_file.write_text(yaml.safe_dump(tiny_grid(cells=[FAILING])))
     (out / "tables.md").unlink()
+    machines = sorted(out.glob("cells/*/machine.jsonl"))
+    machines[0].unlink()  # a cell trained before run folders recorded their hosts
     assert main(["ablate", str(grid_file), "--out", str(out), "--collect"]) == 0
-    assert (out / "tables.md").is_file()
+    assert "cores: 3 cells; not recorded: 1 cell." in (out / "tables.md").read_text()
+    for path in machines[1:]:
+        path.unlink()
+    assert main(["ablate", str(grid_file), "--out", str(out), "--collect"]) == 0
+    assert "Hosts" not in (out / "tables.md").read_text()  # an archive from before: as it was written
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump(tiny_grid(methods=["nope"])))
     assert main(["ablate", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "x")]) == 2
     assert "unknown recipe 'nope'" in capsys.readouterr().err

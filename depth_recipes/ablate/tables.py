@@ -4,6 +4,7 @@ a method is compared with its baseline: :func:`compare_methods`."""
 from __future__ import annotations
 
 import statistics
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -12,7 +13,7 @@ from ..files import atomic_write_text
 from ..gates import GATES, constant_scores
 from ..report import ERROR_VARIANCE, TABLE_METRICS, Table, format_values
 from ..stats import PairedComparison, holm, paired_comparison
-from .collect import finished_results
+from .collect import cell_folder, finished_results
 from .schema import Grid
 
 __all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "grid_tables", "write_tables",
@@ -180,6 +181,21 @@ def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTa
     return sorted(tables, key=lambda t: t.protocol != "intra")
 
 
+def hosts_line(grid: Grid, out: Path) -> str | None:
+    """Which hosts trained the finished cells (their machine.jsonl), or None where no cell recorded
+    one: a seed fixes a trajectory only on one kind of host, so a reader should know when a grid
+    mixed them."""
+    hosts: Counter[str] = Counter()
+    for cell, _ in finished_results(grid, out):
+        machines = cell_folder(out, cell).read_machines()
+        names = list(dict.fromkeys(f"{m.get('cpu')}, {m.get('cores')} cores" for m in machines))  # in order
+        hosts[" then ".join(names) if names else "not recorded"] += 1
+    if set(hosts) <= {"not recorded"}:
+        return None
+    return "Hosts (the cells' machine.jsonl): " + "; ".join(
+        f"{name}: {count} cell{'s' * (count != 1)}" for name, count in hosts.most_common()) + "."
+
+
 def write_tables(grid: Grid, out: Path) -> Path:
     """``tables.md``: the paper's layout, one table per (train → test), intra-dataset first."""
     finished = len(finished_results(grid, out))
@@ -189,6 +205,9 @@ def write_tables(grid: Grid, out: Path) -> Path:
         lines += [grid.description, ""]
     lines += [f"{finished} of {len(grid.cells)} cells finished; seeds {seeds}. Each row: mean ± std over "
               f"the seeds (n: how many); δ in %. {COMPARISON_NOTE}.", ""]
+    hosts = hosts_line(grid, out)
+    if hosts:
+        lines += [hosts, ""]
     sections = {"intra": "## Intra-dataset", "cross": "## Zero-shot cross-dataset"}
     current = None
     for entry in grid_tables(grid, out):
