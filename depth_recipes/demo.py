@@ -137,8 +137,10 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
     activity = (f"The meta stage acted: over its {iterations} meta-iterations the L = {config.meta.inner_steps} "
                 f"inner steps (α = {config.meta.inner_lr:g}) lowered the batch loss by {100 * drop:.1f} % in the "
                 f"median one and moved the weights by ‖θᴸ − θ⁰‖ = {distance:.3f} (median).")
-    machines = cell_folder(out, cells[META]).read_machines()  # a seed repeats bit for bit on one kind of host only
-    host = f" on {machines[-1]['cpu']} ({machines[-1]['threads']} thread each)" if machines else ""
+    machines, host = cell_folder(out, cells[META]).read_machines(), ""
+    if machines:  # a seed repeats bit for bit on one kind of host only: name it
+        cpu, threads = machines[-1]["cpu"], machines[-1]["threads"]
+        host = f" on {cpu}, {threads} thread{'s' * (threads != 1)} per run"
     header = (f"{config.model.encoder} at {config.data.size[0]}×{config.data.size[1]} from random initialisation, "
               f"trained on {config.data.train} ({config.data.train_limit} images) by the benchmark protocol "
               f"(preset=bench, half its data), seed {config.seed}, one run per method{host}. Errors (MAE, AbsRel, "

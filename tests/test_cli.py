@@ -129,7 +129,7 @@ def test_demo_writes_tables_and_a_self_contained_report(tmp_path):
         assert f"synthetic/replica → {test}" in summary
     assert "+Meta (meta_init) vs DSL, compute-matched, Δ" in summary
     assert "constant prediction (training median)" in summary and "Learning gate" in summary
-    assert "one run per method on " in summary and "(1 thread each)" in summary  # the host it ran on
+    assert "one run per method on " in summary and ", 1 thread per run." in summary  # the host it ran on
     assert "The meta stage acted" in summary and "**Verdict**: Against the compute-matched DSL" in summary
     assert (tmp_path / "tables.md").read_text().strip() == summary.strip()
     html = (tmp_path / "report.html").read_text()

@@ -195,7 +195,12 @@ def test_each_process_that_trains_the_folder_is_recorded(finished, tmp_path):
     assert [row["resumed"] for row in folder.read_machines()] == [False, True]
     run(folder.path)  # finished: nothing trains, nothing is recorded
     assert len(folder.read_machines()) == 2
-    folder.machine.write_text('{"host"\n')
+    with open(folder.machine, "a") as f:
+        f.write('{"time": "2026-')  # what a kill mid-append leaves: left out, then dropped
+    assert len(folder.read_machines()) == 2
+    folder.record_machine({"resumed": True})
+    assert [row["resumed"] for row in folder.read_machines()] == [False, True, True]
+    folder.machine.write_text('{"host"\n{"host": "a"}\n')
     with pytest.raises(DamagedFileError, match="machine.jsonl cannot be read"):
         folder.read_machines()
     assert RunFolder(tmp_path / "never-trained").read_machines() == []

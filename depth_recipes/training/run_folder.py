@@ -8,9 +8,9 @@
   metrics.jsonl it was written after, the resolved config and a digest of all of it;
 * ``model.safetensors`` (its metadata: the resolved config and a digest of the tensors) and
   ``results.json`` when the run is finished;
-* ``machine.jsonl``: a row per process that trained the folder (a start or a resume): time, host,
-  CPU, threads, device, versions (``runtime.machine_info``), since a seed fixes the trajectory
-  only on one kind of host.
+* ``machine.jsonl``: a row per start or resume (rank 0's machine): time, host, CPU, threads,
+  device, versions (``runtime.machine_info``), since a seed fixes the trajectory only on one kind
+  of host.
 
 Every file but the two .jsonl (appended and fsynced) is written atomically
 (``depth_recipes.files``); what is read back is verified (:meth:`RunFolder.load_checkpoint`,
@@ -240,17 +240,24 @@ class RunFolder:
     # ---- machine.jsonl ------------------------------------------------------------------------
     def record_machine(self, row: dict) -> None:
         """Append the row of a process that trains this folder (``runtime.machine_info``)."""
+        text = self.machine.read_text() if self.machine.is_file() else ""
+        if not text.endswith("\n") and text:  # torn by a kill mid-append: drop the fragment first
+            atomic_write_text(self.machine, text[:text.rfind("\n") + 1])
         _append_rows(self.machine, [row])
 
     def read_machines(self) -> list[dict]:
-        """The rows of machine.jsonl, oldest first (none for a folder trained before it existed)."""
+        """The rows of machine.jsonl, oldest first (none for a folder trained before it existed);
+        a torn last row is left out, any other bad row refused, naming the file."""
         if not self.machine.is_file():
             return []
+        text = self.machine.read_text()
+        lines = text.splitlines()
+        if lines and not text.endswith("\n"):
+            lines.pop()  # torn by a kill mid-append; the next record_machine drops it from the file
         try:
-            return [json.loads(line) for line in self.machine.read_text().splitlines() if line.strip()]
-        except (OSError, json.JSONDecodeError) as error:
-            raise DamagedFileError(f"{self.machine} cannot be read ({_first_line(error)}); the file is damaged") \
-                from None
+            return [json.loads(line) for line in lines if line.strip()]
+        except json.JSONDecodeError as error:
+            raise DamagedFileError(f"{self.machine} cannot be read ({error.msg}); the file is damaged") from None
 
     # ---- checkpoint, weights, results ---------------------------------------------------------
     def load_checkpoint(self) -> dict[str, Any] | None:
