@@ -501,7 +501,7 @@ def test_summaries_draw_no_conclusion_from_one_or_two_pairs(seeds, verdict):
 def test_an_archived_grid_counts_as_finished_and_rebuilds_its_tables(ran, tmp_path):
     """The small files of finished cells (no weights) are enough: another machine rebuilds the
     tables from them and reruns nothing."""
-    from depth_recipes.ablate.collect import ARCHIVED_FILES
+    from depth_recipes.ablate.collect import ARCHIVED_FILES, ARCHIVED_IF_PRESENT
 
     out, grid = ran[0], ran[1]
     archive = tmp_path / "archive"
@@ -509,7 +509,7 @@ def test_an_archived_grid_counts_as_finished_and_rebuilds_its_tables(ran, tmp_pa
         source = out / "cells" / cell.name
         if (source / "model.safetensors").is_file():
             (archive / "cells" / cell.name).mkdir(parents=True)
-            for name in ARCHIVED_FILES:
+            for name in ARCHIVED_FILES + ARCHIVED_IF_PRESENT:
                 shutil.copy2(source / name, archive / "cells" / cell.name / name)
 
     def no_training(*args, **kwargs):

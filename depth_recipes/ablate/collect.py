@@ -14,11 +14,13 @@ from ..training.run_folder import RunFolder
 from .schema import Cell, Grid
 
 __all__ = ["RESULT_COLUMNS", "METRIC_COLUMNS", "EXTRA_COLUMNS", "cell_folder", "cell_finished", "holds_cell",
-           "finished_results", "write_results_csv", "ARCHIVED_FILES"]
+           "finished_results", "write_results_csv", "ARCHIVED_FILES", "ARCHIVED_IF_PRESENT"]
 
 # What a finished cell keeps when its grid is archived (committed to a repository, moved to another
-# machine): enough to count it as finished and rebuild the tables and curves, without its weights.
+# machine): enough to count it as finished and rebuild the tables and curves, without its weights;
+# and, where the cell has it, the record of its hosts (cells trained before it existed have none).
 ARCHIVED_FILES = ("config.yaml", "results.json", "metrics.jsonl")
+ARCHIVED_IF_PRESENT = ("machine.jsonl",)
 
 RESULT_COLUMNS = ("recipe", "encoder", "train", "test", "seed")
 METRIC_COLUMNS = ("mae", "abs_rel", "rmse", "delta1", "delta2", "delta3", "sq_rel", "rmse_log", "error_var",
