@@ -14,7 +14,7 @@ from ..gates import GATES, constant_scores
 from ..report import ERROR_VARIANCE, TABLE_METRICS, Table, format_values
 from ..stats import PairedComparison, holm, paired_comparison
 from .collect import cell_folder, finished_results
-from .schema import Grid
+from .schema import Cell, Grid
 
 __all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "grid_tables", "write_tables",
            "COMPARISON_NOTE"]
@@ -181,12 +181,12 @@ def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTa
     return sorted(tables, key=lambda t: t.protocol != "intra")
 
 
-def hosts_line(grid: Grid, out: Path) -> str | None:
+def hosts_line(out: Path, finished: Sequence[Cell]) -> str | None:
     """Which hosts trained the finished cells (their machine.jsonl), or None where no cell recorded
     one: a seed fixes a trajectory only on one kind of host, so a reader should know when a grid
     mixed them."""
     hosts: Counter[str] = Counter()
-    for cell, _ in finished_results(grid, out):
+    for cell in finished:
         machines = cell_folder(out, cell).read_machines()
         names = list(dict.fromkeys(f"{m.get('cpu')}, {m.get('cores')} cores" for m in machines))  # in order
         hosts[" then ".join(names) if names else "not recorded"] += 1
@@ -198,14 +198,14 @@ def hosts_line(grid: Grid, out: Path) -> str | None:
 
 def write_tables(grid: Grid, out: Path) -> Path:
     """``tables.md``: the paper's layout, one table per (train → test), intra-dataset first."""
-    finished = len(finished_results(grid, out))
+    finished = [cell for cell, _ in finished_results(grid, out)]
     seeds = sorted({c.seed for c in grid.cells})
     lines = [f"# {grid.name}", ""]
     if grid.description:
         lines += [grid.description, ""]
-    lines += [f"{finished} of {len(grid.cells)} cells finished; seeds {seeds}. Each row: mean ± std over "
+    lines += [f"{len(finished)} of {len(grid.cells)} cells finished; seeds {seeds}. Each row: mean ± std over "
               f"the seeds (n: how many); δ in %. {COMPARISON_NOTE}.", ""]
-    hosts = hosts_line(grid, out)
+    hosts = hosts_line(out, finished)
     if hosts:
         lines += [hosts, ""]
     sections = {"intra": "## Intra-dataset", "cross": "## Zero-shot cross-dataset"}
