@@ -1,5 +1,6 @@
 """reptile-opt: Reptile meta-learning as a torch.optim optimizer wrapper."""
 
+from ._wrapper import StepOutcome
 from .accumulation import GradientAccumulation
 from .errors import NonFiniteError
 from .fomaml import FirstOrderMAML
@@ -8,5 +9,5 @@ from .reptile import ReptileOptimizer
 from .tasks import FineGrainedTasks
 
 __all__ = ["ReptileOptimizer", "FineGrainedTasks", "GradientAccumulation", "LerpSGD", "NonFiniteError",
-           "FirstOrderMAML"]
+           "FirstOrderMAML", "StepOutcome"]
 __version__ = "0.1.0"

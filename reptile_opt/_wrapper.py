@@ -1,15 +1,39 @@
-"""Shared plumbing for optimizers that wrap an inner ``torch.optim.Optimizer``."""
+"""The contract every optimizer wrapper of reptile_opt keeps (docs/reptile_optimizer.md, "The
+wrapper contract"): shared param groups, adopted new groups, one non-finite policy whose outcome
+the caller can read, buffers put back on a skip, and a versioned state dict checked in full
+before anything changes."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Any
+import enum
+import numbers
+from collections.abc import Iterator, Sequence
+from typing import Any, ClassVar
 
+import torch
+from torch import Tensor, nn
 from torch.optim import Optimizer
 
+from ._checks import check_bool, check_choice, check_count
 from ._compile import eager, install_compile_support
+from ._tensors import copy_
+from .errors import NonFiniteError
+from .functional import all_finite
 
-__all__ = ["WrappedOptimizer", "check_inner", "wrapped_chain"]
+__all__ = ["STATE_VERSION", "StepOutcome", "WrappedOptimizer", "check_header", "check_inner", "check_saved_count",
+           "check_saved_optimizer", "wrapped_chain"]
+
+# The version of every wrapper's state_dict format; load_state_dict reads this one only.
+STATE_VERSION = 1
+NONFINITE_POLICIES = ("raise", "skip")
+
+
+class StepOutcome(str, enum.Enum):
+    """What the last ``step()`` of a wrapper did (``opt.last_outcome``)."""
+
+    ACCUMULATING = "accumulating"  # counted inside the window or meta-iteration: no wrapper update yet
+    STEPPED = "stepped"  # the wrapper's update was taken (the meta step, the window's inner step)
+    SKIPPED = "skipped"  # the update met non-finite values and was skipped (on_nonfinite="skip")
 
 
 def check_inner(inner: object) -> None:
@@ -28,37 +52,198 @@ def wrapped_chain(optimizer: Optimizer) -> Iterator[Optimizer]:
         optimizer = optimizer.inner
 
 
+def check_saved_count(state_dict: dict[str, Any], key: str, owner: str, minimum: int = 0) -> int:
+    """``state_dict[key]``, an int ≥ ``minimum`` (bools refused), or a ValueError naming it."""
+    value = state_dict[key]
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"Invalid {owner} state_dict: {key} {value!r} is not an int ≥ {minimum}")
+    return int(value)
+
+
+def check_header(state_dict: object, owner: str, keys: Sequence[str]) -> None:
+    """A state_dict of ``owner``'s kind and this version, holding ``keys``; else one line naming the field."""
+    if not isinstance(state_dict, dict):
+        raise TypeError(f"Invalid {owner} state_dict: expected a dict, got {type(state_dict).__name__}")
+    kind = state_dict.get("kind")
+    if kind != owner:
+        what = f"a {kind}'s" if isinstance(kind, str) else "not a reptile_opt state_dict (no 'kind')"
+        raise ValueError(f"Invalid {owner} state_dict: kind: it is {what}")
+    version = state_dict.get("version")
+    if version != STATE_VERSION:
+        raise ValueError(f"Invalid {owner} state_dict: version {version!r}; this reptile_opt reads "
+                         f"version {STATE_VERSION}")
+    missing = [k for k in keys if k not in state_dict]
+    if missing:
+        raise ValueError(f"Invalid {owner} state_dict: missing keys {missing}")
+
+
+def check_saved_optimizer(saved: Any, optimizer: Optimizer, key: str, owner: str) -> None:
+    """``saved`` is an optimizer state_dict with ``optimizer``'s param group sizes."""
+    groups = saved.get("param_groups") if isinstance(saved, dict) else None
+    if not isinstance(groups, list) or "state" not in saved or \
+            not all(isinstance(g, dict) and isinstance(g.get("params"), list) for g in groups):
+        raise ValueError(f"Invalid {owner} state_dict: {key} is not an optimizer state_dict")
+    saved_sizes = [len(g["params"]) for g in groups]
+    sizes = [len(g["params"]) for g in optimizer.param_groups]
+    if saved_sizes != sizes:
+        raise ValueError(f"Invalid {owner} state_dict: {key} param group sizes {saved_sizes} do not match "
+                         f"this optimizer's {sizes}")
+
+
 class WrappedOptimizer(Optimizer):
     """An Optimizer whose ``param_groups`` and ``state`` *are* those of ``inner``.
 
     Sharing the group dicts means an ``LRScheduler`` or a user editing ``opt.param_groups``
-    acts on the inner optimizer, and tools that walk ``opt.state`` see the inner state.
-    Subclasses implement ``step`` and a ``_state()``/``_load_state(state_dict)`` pair; this
-    class runs the base class's state_dict hooks around them.
+    acts on the inner optimizer, and tools that walk ``opt.state`` see the inner state. On top,
+    every wrapper keeps one contract:
+
+    * **Param groups**: ``add_param_group`` (on the wrapper or on ``inner``) is adopted by
+      whatever the wrapper keeps per group (meta weights, the meta optimizer's groups).
+    * **Non-finite policy**: ``on_nonfinite="raise"`` raises ``NonFiniteError``; ``"skip"``
+      drops the update, counts it in ``skipped_steps``, and after ``max_consecutive_skips``
+      skips in a row raises. Either way the weights, the inner state and, given ``module=``,
+      the module's buffers are put back as they were before the bad update began.
+    * **Outcome**: ``last_outcome`` says what the last ``step()`` did (a ``StepOutcome``).
+    * **State**: ``state_dict()`` carries ``"kind"`` and ``"version"``; ``load_state_dict``
+      refuses another kind, another version, other hyperparameters that fix the trajectory
+      (``inner_steps``, ``accumulation_steps``) and another parameter layout, in one line naming
+      the field, before anything changes.
+
+    Subclasses implement ``step``, ``_state()`` / ``_check_state(state_dict)`` /
+    ``_load_state(state_dict)`` and, where they keep something per param group,
+    ``_adopt_group(index, group)``.
     """
 
-    def __init__(self, inner: Optimizer) -> None:
+    STATE_KEYS: ClassVar[tuple[str, ...]] = ()  # the subclass's own state_dict keys
+    UPDATE: ClassVar[str] = "step"  # what the wrapper's update is called in messages
+    inner: Optimizer
+
+    def __init__(self, inner: Optimizer, *, on_nonfinite: str = "raise", check_finite: bool = True,
+                 max_consecutive_skips: int = 10, module: nn.Module | None = None) -> None:
         check_inner(inner)
+        check_choice("on_nonfinite", on_nonfinite, NONFINITE_POLICIES)
+        check_bool("check_finite", check_finite)
+        max_consecutive_skips = check_count("max_consecutive_skips", max_consecutive_skips)
+        if on_nonfinite == "skip" and not check_finite:
+            raise ValueError("Invalid on_nonfinite: 'skip' needs check_finite=True")
+        if module is not None and not isinstance(module, nn.Module):
+            raise TypeError(f"Invalid module: expected a torch.nn.Module, got {type(module).__name__}")
         install_compile_support(type(self))
         self.inner = inner
+        self.on_nonfinite = on_nonfinite
+        self.check_finite = check_finite
+        self.max_consecutive_skips = max_consecutive_skips
+        self.module = module
+        self.skipped_steps = 0
+        self.last_outcome: StepOutcome | None = None
+        self._consecutive_skips = 0
+        self._saved_buffers: list[Tensor] | None = None
+        self._adopted_groups = len(inner.param_groups)
         super().__init__(inner.param_groups, inner.defaults)
         self.param_groups = inner.param_groups
         self.state = inner.state
+        self._save_buffers()
+
+    # --- param groups ----------------------------------------------------------------------
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
-        # Optimizer.__init__ calls this for the inner optimizer's own groups; those are already
-        # in place. Later calls add the group to the inner optimizer.
-        if not any(param_group is g for g in self.inner.param_groups):
-            self.inner.add_param_group(param_group)
+        """Add a param group to the inner optimizer, and adopt it (its meta weights, meta group)."""
+        if any(param_group is g for g in self.inner.param_groups):
+            return  # Optimizer.__init__ adding the inner optimizer's own groups: already in place
+        self.inner.add_param_group(param_group)
+        self._adopt_new_groups()
+
+    def _adopt_new_groups(self) -> None:
+        """Adopt the groups added since the last look (through ``inner.add_param_group`` too)."""
+        groups = self.inner.param_groups
+        if self.param_groups is not groups:  # the inner optimizer was reloaded on its own
+            self.param_groups, self.state = groups, self.inner.state
+        if len(groups) < self._adopted_groups:
+            raise RuntimeError(f"{type(self).__name__}: the inner optimizer has {len(groups)} param groups, "
+                               f"but {self._adopted_groups} were adopted; param groups cannot be removed")
+        while self._adopted_groups < len(groups):
+            self._adopt_group(self._adopted_groups, groups[self._adopted_groups])
+            self._adopted_groups += 1
+
+    def _adopt_group(self, index: int, group: dict[str, Any]) -> None:
+        """Keep what the wrapper keeps per group for a new one (nothing, by default)."""
+
+    def _params(self) -> list[Tensor]:
+        return [p for group in self.inner.param_groups for p in group["params"]]
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         self.inner.zero_grad(set_to_none=set_to_none)
+
+    # --- the non-finite policy -------------------------------------------------------------
+
+    def _buffers(self) -> list[Tensor]:
+        return [] if self.module is None else list(self.module.buffers())
+
+    def _save_buffers(self) -> None:
+        """The module's buffers as the next update begins: what a skip puts back."""
+        buffers = self._buffers()
+        saved = self._saved_buffers
+        if saved is not None and len(saved) == len(buffers) and all(
+                s.shape == b.shape and s.dtype == b.dtype and s.device == b.device
+                for s, b in zip(saved, buffers, strict=True)):
+            with torch.no_grad():
+                copy_(saved, buffers, foreach=False)
+        else:  # the first time, or after model.to(): new copies
+            self._saved_buffers = [b.detach().clone() for b in buffers]
+
+    @eager
+    def _buffers_finite(self) -> bool:
+        return all_finite([b for b in self._buffers() if b.is_floating_point()])
+
+    @eager
+    def _skip_or_raise(self, what: str, count: int, restored: str) -> None:
+        """After a bad update: put the buffers back, then count a skip or raise NonFiniteError.
+
+        ``count`` is the number of updates taken so far; ``restored`` says what the subclass
+        has already put back."""
+        buffers = self._buffers()
+        if buffers and self._saved_buffers is not None:
+            with torch.no_grad():
+                copy_(buffers, self._saved_buffers, foreach=False)
+            restored += ", and the module's buffers were put back"
+        if self.on_nonfinite == "skip" and self._consecutive_skips < self.max_consecutive_skips:
+            self.skipped_steps += 1
+            self._consecutive_skips += 1
+            self.last_outcome = StepOutcome.SKIPPED
+            return
+        limit = ""
+        if self.on_nonfinite == "skip":
+            limit = f" after {self._consecutive_skips} consecutive skipped {self.UPDATE}s"
+            self._consecutive_skips = 0
+        self.last_outcome = None
+        raise NonFiniteError(f"{type(self).__name__}: {what} reached {self.UPDATE} {count + 1}{limit}; {restored}")
+
+    @eager
+    def _stepped(self) -> None:
+        """After an update taken: the policy's counter resets and the buffers are saved anew."""
+        self._consecutive_skips = 0
+        self.last_outcome = StepOutcome.STEPPED
+        self._save_buffers()
+
+    # --- state_dict ------------------------------------------------------------------------
 
     @eager
     def state_dict(self) -> dict[str, Any]:
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
-        state_dict = self._state()
+        self._adopt_new_groups()
+        saved_buffers = self._saved_buffers if self.module is not None else None
+        state_dict = {
+            "kind": type(self).__name__,
+            "version": STATE_VERSION,
+            "inner": self.inner.state_dict(),
+            "inner_type": type(self.inner).__qualname__,
+            "param_shapes": [[list(p.shape) for p in g["params"]] for g in self.inner.param_groups],
+            "skipped_steps": self.skipped_steps,
+            "consecutive_skips": self._consecutive_skips,
+            "buffers": None if saved_buffers is None else [b.clone() for b in saved_buffers],
+            **self._state(),
+        }
         for post_hook in self._optimizer_state_dict_post_hooks.values():
             result = post_hook(self, state_dict)
             if result is not None:
@@ -67,12 +252,26 @@ class WrappedOptimizer(Optimizer):
 
     @eager
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if not isinstance(state_dict, dict):
+            check_header(state_dict, type(self).__name__, ())
         state_dict = dict(state_dict)
         for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
             result = pre_hook(self, state_dict)
             if result is not None:
                 state_dict = result
+        self._adopt_new_groups()
+        self._check_common(state_dict)
+        self._check_state(state_dict)  # everything is checked before anything changes
+        self.inner.load_state_dict(state_dict["inner"])
+        self.skipped_steps = int(state_dict["skipped_steps"])
+        self._consecutive_skips = int(state_dict["consecutive_skips"])
+        if state_dict["buffers"] is not None and self.module is not None:
+            self._saved_buffers = [b.clone() for b in state_dict["buffers"]]
+        else:  # saved without a module: the buffers as they are now are the best start there is
+            self._saved_buffers = None
+            self._save_buffers()
         self._load_state(state_dict)
+        self.last_outcome = None
         # torch.optim's load_state_dict gives the inner optimizer new group dicts and a new state
         # dict; share those, so schedulers and tools acting on this optimizer still reach them.
         self.param_groups = self.inner.param_groups
@@ -80,11 +279,42 @@ class WrappedOptimizer(Optimizer):
         for post_hook in self._optimizer_load_state_dict_post_hooks.values():
             post_hook(self)
 
-    @staticmethod
-    def _require_keys(state_dict: dict[str, Any], keys: tuple[str, ...], owner: str) -> None:
-        missing = [k for k in keys if k not in state_dict]
-        if missing:
-            raise ValueError(f"Invalid {owner} state_dict: missing keys {missing}")
+    def _check_common(self, state_dict: dict[str, Any]) -> None:
+        owner = type(self).__name__
+        check_header(state_dict, owner, ("inner", "inner_type", "param_shapes", "skipped_steps", "consecutive_skips",
+                                         "buffers", *self.STATE_KEYS))
+        if state_dict["inner_type"] != type(self.inner).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: inner_type {state_dict['inner_type']} state, but the "
+                             f"inner optimizer here is {type(self.inner).__qualname__}")
+        shapes = [[list(p.shape) for p in g["params"]] for g in self.inner.param_groups]
+        if state_dict["param_shapes"] != shapes:
+            raise ValueError(f"Invalid {owner} state_dict: param_shapes {_shapes(state_dict['param_shapes'])} "
+                             f"do not match this optimizer's {_shapes(shapes)}")
+        check_saved_optimizer(state_dict["inner"], self.inner, "inner", owner)
+        for key in ("skipped_steps", "consecutive_skips"):
+            check_saved_count(state_dict, key, owner)
+        buffers = state_dict["buffers"]
+        if buffers is not None and self.module is not None:
+            live = self._buffers()
+            if not isinstance(buffers, list) or len(buffers) != len(live) or not all(
+                    isinstance(s, Tensor) and s.shape == b.shape for s, b in zip(buffers, live, strict=True)):
+                raise ValueError(f"Invalid {owner} state_dict: buffers do not match the module's buffers")
+
+    def _check_equal(self, state_dict: dict[str, Any], key: str, live: int) -> None:
+        """A saved hyperparameter that fixes the trajectory must be the live one."""
+        saved = check_saved_count(state_dict, key, type(self).__name__, minimum=1)
+        if saved != live:
+            raise ValueError(f"Invalid {type(self).__name__} state_dict: {key} {saved}, but this optimizer's "
+                             f"is {live}")
+
+    def _state(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _check_state(self, state_dict: dict[str, Any]) -> None:
+        """Refuse (ValueError naming the field) what ``_load_state`` could not load; change nothing."""
+
+    def _load_state(self, state_dict: dict[str, Any]) -> None:
+        raise NotImplementedError
 
     def __getstate__(self) -> dict[str, Any]:
         # All of it, not only Optimizer's three keys: the inner optimizer, meta weights and
@@ -94,3 +324,8 @@ class WrappedOptimizer(Optimizer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         install_compile_support(type(self))  # unpickled in a process that built none yet
         super().__setstate__(state)  # restores hook dicts and re-patches step, as torch.optim does
+
+
+def _shapes(groups: Sequence[Any]) -> str:
+    text = repr(groups)
+    return text if len(text) <= 120 else text[:117] + "..."

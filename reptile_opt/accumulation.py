@@ -7,43 +7,103 @@ one inner step on their concatenation. (To reproduce summed gradients, multiply 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.optim import Optimizer
 
 from ._checks import check_count
-from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
+from ._wrapper import StepOutcome, WrappedOptimizer, check_inner, check_saved_count, wrapped_chain
+from .functional import all_finite
 
 __all__ = ["GradientAccumulation"]
+
+
+class _NonFiniteWindow(Exception):
+    """Raised inside a closure to stop the inner optimizer before it steps on a bad window."""
 
 
 class GradientAccumulation(WrappedOptimizer):
     """Step ``inner`` once per ``accumulation_steps`` calls of ``step()``, on the mean gradient.
 
     ``zero_grad()`` only clears gradients at the start of an accumulation window, so the usual
-    ``zero_grad(); loss.backward(); step()`` loop accumulates without changes.
+    ``zero_grad(); loss.backward(); step()`` loop accumulates without changes. Under DDP, wrap
+    each micro-batch's forward and backward in ``accumulate(ddp_model)``, so gradients are
+    all-reduced once per window, on its last micro-batch, as nanoGPT does::
+
+        for batch in loader:
+            with opt.accumulate(ddp_model):
+                loss_fn(ddp_model, batch).backward()
+            opt.step()
+            opt.zero_grad()
+
+    Args:
+        inner: the optimizer that steps once per window (any ``torch.optim.Optimizer``).
+        accumulation_steps: N, the micro-batches per window (an int ≥ 1).
+        on_nonfinite: what non-finite gradients (or a closure's non-finite loss) at the window's
+            end do: ``"raise"`` a ``NonFiniteError``, or ``"skip"`` the window, counted in
+            ``skipped_steps``. Either way the window's gradients are discarded, the weights and
+            inner state are untouched, and the next ``step()`` starts a new window.
+        check_finite: check at all (one fused norm over the gradients and one host sync per
+            window); ``False`` steps on whatever the gradients hold.
+        max_consecutive_skips: with ``"skip"``, this many windows in a row may be skipped; the
+            next non-finite one raises.
+        module: the model being trained, whose buffers (BatchNorm running statistics) are
+            checked at the window's end and put back to their values at its start when it is
+            skipped or raises.
+
+    ``last_outcome`` is ``StepOutcome.ACCUMULATING`` inside a window, ``STEPPED`` when the inner
+    optimizer stepped, ``SKIPPED`` when the window was dropped.
     """
 
-    def __init__(self, inner: Optimizer, accumulation_steps: int) -> None:
+    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "accumulated_grads", "losses_finite")
+    UPDATE = "accumulation window"
+
+    def __init__(self, inner: Optimizer, accumulation_steps: int, *, on_nonfinite: str = "raise",
+                 check_finite: bool = True, max_consecutive_skips: int = 10, module: nn.Module | None = None) -> None:
         check_inner(inner)
         if any(isinstance(o, GradientAccumulation) for o in wrapped_chain(inner)):
             raise TypeError(
                 "Invalid inner optimizer: a GradientAccumulation cannot be nested in another; "
                 "wrap the plain inner optimizer once, with accumulation_steps the product"
             )
-        check_count("accumulation_steps", accumulation_steps)
+        accumulation_steps = check_count("accumulation_steps", accumulation_steps)
+        super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
+                         max_consecutive_skips=max_consecutive_skips, module=module)
         self.accumulation_steps = accumulation_steps
         self.micro_step_count = 0  # micro-batches accumulated in the current window
-        super().__init__(inner)
+        self.window_count = 0  # windows whose inner step was taken
+        self._losses_finite = True  # the closure losses of the window so far
+
+    @property
+    def last_micro_step(self) -> bool:
+        """Whether the next ``step()`` ends the window (and steps ``inner``)."""
+        return self.micro_step_count + 1 >= self.accumulation_steps
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         if self.micro_step_count == 0:
             self.inner.zero_grad(set_to_none=set_to_none)
 
-    def step(self, closure: Callable[[], Tensor] | None = None) -> Tensor | None:
+    @contextlib.contextmanager
+    def accumulate(self, model: nn.Module) -> Iterator[None]:
+        """The context of one micro-batch's forward and backward passes.
+
+        For a ``DistributedDataParallel`` model it is ``model.no_sync()`` on all but the window's
+        last micro-batch, so the gradients are all-reduced once per window (the summed gradient,
+        averaged over ranks: the same mean as syncing every micro-batch). For any other model it
+        does nothing.
+        """
+        if isinstance(model, DistributedDataParallel) and not self.last_micro_step:
+            with model.no_sync():
+                yield
+        else:
+            yield
+
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
         """Accumulate one micro-batch; on every ``accumulation_steps``-th call, step ``inner``.
 
         A closure (torch.optim's contract: it clears the gradients through this optimizer's
@@ -55,70 +115,110 @@ class GradientAccumulation(WrappedOptimizer):
         re-evaluations at new points (LBFGS's later iterations and line search) can only see
         the last micro-batch, whose gradient they get alone.
         """
-        if self.micro_step_count + 1 < self.accumulation_steps:
+        self._adopt_new_groups()
+        if not self.last_micro_step:
             loss = None
             if closure is not None:
                 with torch.enable_grad():
                     loss = closure()
+                self._note_loss(loss)
             self.micro_step_count += 1
+            self.last_outcome = StepOutcome.ACCUMULATING
             return loss
-        if closure is None:
-            self._average_grads()
-            loss = self.inner.step()
-        else:
-            loss = self.inner.step(self._window_closure(closure))
+        try:
+            if closure is None:
+                self._end_window()
+                loss = self.inner.step()
+            else:
+                loss = self.inner.step(self._window_closure(closure))
+        except _NonFiniteWindow as bad:
+            self._skip_window(str(bad))
+            return None
         self.micro_step_count = 0
+        self.window_count += 1
+        self._losses_finite = True
+        self._stepped()
         return loss
 
-    def _window_closure(self, closure: Callable[[], Tensor]) -> Callable[[], Tensor]:
+    def _note_loss(self, loss: object) -> None:
+        if self.check_finite and isinstance(loss, Tensor):
+            self._losses_finite = self._losses_finite and bool(loss.detach().isfinite().all())
+
+    def _end_window(self) -> None:
+        """The window's mean gradient, checked: raises _NonFiniteWindow for a bad window."""
+        grads = [p.grad for p in self._params() if p.grad is not None]
+        if self.check_finite:
+            if not self._losses_finite:
+                raise _NonFiniteWindow("a non-finite loss")
+            if not all_finite(grads):
+                raise _NonFiniteWindow("non-finite gradients")
+            if self.module is not None and not self._buffers_finite():
+                raise _NonFiniteWindow("non-finite buffers")
+        if grads and self.accumulation_steps > 1:
+            torch._foreach_div_(grads, float(self.accumulation_steps))
+
+    def _skip_window(self, what: str) -> None:
+        self.inner.zero_grad(set_to_none=True)
+        self.micro_step_count = 0
+        self._losses_finite = True
+        self._skip_or_raise(what, self.window_count, "its gradients were discarded and the weights and inner "
+                                                     "optimizer state are untouched")
+
+    def _window_closure(self, closure: Callable[[], float]) -> Callable[[], float]:
         evaluations = 0
 
-        def window_closure() -> Tensor:
+        def window_closure() -> float:
             nonlocal evaluations
             if evaluations:  # a re-evaluation: the window's earlier gradients are stale here
                 self.inner.zero_grad()
             with torch.enable_grad():
                 loss = closure()
             if not evaluations:
-                self._average_grads()
+                self._note_loss(loss)
+                self._end_window()  # before the inner optimizer uses the gradients
             evaluations += 1
             return loss
 
         return window_closure
 
-    def _average_grads(self) -> None:
-        grads = [p.grad for p in self._params() if p.grad is not None]
-        if grads:
-            torch._foreach_div_(grads, float(self.accumulation_steps))
-
-    def _params(self) -> list[Tensor]:
-        return [p for g in self.param_groups for p in g["params"]]
-
     def _state(self) -> dict[str, Any]:
         # Mid-window, the gradients summed so far are part of the state: resuming needs them.
         grads = [p.grad for p in self._params()] if self.micro_step_count else []
         return {
-            "inner": self.inner.state_dict(),
             "accumulation_steps": self.accumulation_steps,
             "micro_step_count": self.micro_step_count,
+            "window_count": self.window_count,
             "accumulated_grads": grads,
+            "losses_finite": self._losses_finite,
         }
 
+    def _check_state(self, state_dict: dict[str, Any]) -> None:
+        owner = "GradientAccumulation"
+        self._check_equal(state_dict, "accumulation_steps", self.accumulation_steps)
+        micro = check_saved_count(state_dict, "micro_step_count", owner)
+        check_saved_count(state_dict, "window_count", owner)
+        if micro >= self.accumulation_steps:
+            raise ValueError(f"Invalid {owner} state_dict: micro_step_count {micro} must be below "
+                             f"accumulation_steps {self.accumulation_steps}")
+        if not isinstance(state_dict["losses_finite"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: losses_finite {state_dict['losses_finite']!r} is not a bool")
+        grads, params = state_dict["accumulated_grads"], self._params()
+        if not isinstance(grads, list) or len(grads) != (len(params) if micro else 0):
+            raise ValueError(f"Invalid {owner} state_dict: accumulated_grads holds "
+                             f"{len(grads) if isinstance(grads, list) else type(grads).__name__} gradients "
+                             f"{micro} micro-steps into a window of {len(params)} parameters")
+        for g, p in zip(grads, params, strict=False):  # none at a window boundary
+            if g is not None and (not isinstance(g, Tensor) or g.shape != p.shape):
+                raise ValueError(f"Invalid {owner} state_dict: accumulated_grads holds a gradient of shape "
+                                 f"{tuple(g.shape) if isinstance(g, Tensor) else type(g).__name__} for a "
+                                 f"parameter of shape {tuple(p.shape)}")
+
     def _load_state(self, state_dict: dict[str, Any]) -> None:
-        keys = ("inner", "micro_step_count", "accumulated_grads")
-        self._require_keys(state_dict, keys, "GradientAccumulation")
-        grads = state_dict["accumulated_grads"]
-        params = self._params()
-        if grads and len(grads) != len(params):
-            raise ValueError(
-                f"Invalid GradientAccumulation state_dict: {len(grads)} accumulated gradients "
-                f"for {len(params)} parameters"
-            )
-        self.inner.load_state_dict(state_dict["inner"])
         self.micro_step_count = int(state_dict["micro_step_count"])
-        if grads:  # saved only in the middle of a window
-            for p, g in zip(params, grads, strict=True):
-                p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
+        self.window_count = int(state_dict["window_count"])
+        self._losses_finite = state_dict["losses_finite"]
+        for p, g in zip(self._params(), state_dict["accumulated_grads"], strict=False):  # none at a boundary
+            p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
 
     def __repr__(self) -> str:
         return (

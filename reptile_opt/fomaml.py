@@ -17,11 +17,20 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.optim import SGD, Optimizer
 
 from ._checks import check_bool, check_built_meta_optimizer, check_count, check_meta_optimizer_factory, check_rate
-from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
+from ._tensors import drop_non_finite_state
+from ._wrapper import (
+    StepOutcome,
+    WrappedOptimizer,
+    check_inner,
+    check_saved_count,
+    check_saved_optimizer,
+    wrapped_chain,
+)
+from .functional import all_finite
 
 __all__ = ["FirstOrderMAML"]
 
@@ -39,8 +48,20 @@ class FirstOrderMAML(WrappedOptimizer):
         meta_optimizer: a factory ``params -> Optimizer`` for the meta step, called with one
             param group per inner param group (the same parameters), e.g.
             ``functools.partial(torch.optim.Adam, lr=1e-3)``. Default: ``SGD(lr=meta_lr)``.
+            Groups added later (``add_param_group``) get a meta group too.
         reset_inner_state: clear the inner optimizer's state after every meta step, so each
             task starts the inner optimizer afresh.
+        on_nonfinite: what a non-finite meta-gradient (the query gradient at θ'), closure loss
+            or, given ``module``, buffer does at the meta step: ``"raise"`` a
+            ``NonFiniteError``, or ``"skip"`` the meta step, counted in ``skipped_steps``.
+            Either way the parameters are back on θ⁰, inner optimizer state holding non-finite
+            values is dropped and the module's buffers are put back.
+        check_finite: check at all (one fused norm and one host sync per meta step).
+        max_consecutive_skips: with ``"skip"``, this many meta-iterations in a row may be
+            skipped; the next non-finite one raises.
+        module: the model being trained, whose buffers are saved at the start of each
+            meta-iteration and put back when it is skipped. Without it they follow the inner
+            trajectory.
 
     In a meta-iteration, calls 1 to L of ``step()`` are inner steps (the first one keeps θ⁰,
     the parameters its gradient was taken at), and call L + 1 restores θ⁰ and lets the meta
@@ -54,8 +75,13 @@ class FirstOrderMAML(WrappedOptimizer):
                 loss_fn(model, batch).backward()
                 opt.step()
 
-    Buffers (BatchNorm running statistics) follow the inner trajectory; they are not restored.
+    ``last_outcome`` is ``StepOutcome.ACCUMULATING`` after an inner step, ``STEPPED`` or
+    ``SKIPPED`` after the meta step.
     """
+
+    STATE_KEYS = ("meta_optimizer", "meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count",
+                  "steps_in_iteration", "start", "losses_finite")
+    UPDATE = "meta step"
 
     def __init__(
         self,
@@ -65,6 +91,10 @@ class FirstOrderMAML(WrappedOptimizer):
         *,
         meta_optimizer: MetaOptimizerFactory | None = None,
         reset_inner_state: bool = False,
+        on_nonfinite: str = "raise",
+        check_finite: bool = True,
+        max_consecutive_skips: int = 10,
+        module: nn.Module | None = None,
     ) -> None:
         check_inner(inner)
         if any(isinstance(o, FirstOrderMAML) for o in wrapped_chain(inner)):
@@ -73,20 +103,22 @@ class FirstOrderMAML(WrappedOptimizer):
         meta_lr = check_rate("meta_lr", meta_lr)
         check_bool("reset_inner_state", reset_inner_state)
         check_meta_optimizer_factory(meta_optimizer)
+        super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
+                         max_consecutive_skips=max_consecutive_skips, module=module)
         groups = [{"params": list(group["params"])} for group in inner.param_groups]
-        meta = SGD(groups, lr=meta_lr) if meta_optimizer is None else \
+        self.meta_optimizer = SGD(groups, lr=meta_lr) if meta_optimizer is None else \
             check_built_meta_optimizer(meta_optimizer(groups), groups)
         self.inner_steps = inner_steps
         self.reset_inner_state = reset_inner_state
-        self.meta_optimizer = meta
         self.inner_step_count = 0
         self.meta_step_count = 0
         self._steps_in_iteration = 0  # inner steps taken in the current meta-iteration
         self._start: list[Tensor] | None = None  # θ⁰ of the current meta-iteration
-        super().__init__(inner)
+        self._losses_finite = True  # the closure losses of the meta-iteration so far
 
-    def _params(self) -> list[Tensor]:
-        return [p for group in self.inner.param_groups for p in group["params"]]
+    def _adopt_group(self, index: int, group: dict[str, Any]) -> None:
+        """A new group steps in the meta optimizer too (mid-iteration it joins at the next one)."""
+        self.meta_optimizer.add_param_group({"params": list(group["params"])})
 
     def meta_parameters(self) -> Iterator[Tensor]:
         """θ⁰: the current meta-iteration's starting point (the parameters themselves between
@@ -98,60 +130,102 @@ class FirstOrderMAML(WrappedOptimizer):
         """Whether the next ``step()`` is the meta step (L inner steps are done)."""
         return self._steps_in_iteration == self.inner_steps
 
-    def step(self, closure: Callable[[], Tensor] | None = None) -> Tensor | None:
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
         """An inner step on the current (support) gradient, or, after L of them, the meta step."""
         if self.in_query_step:
             loss = None
             if closure is not None:
                 with torch.enable_grad():
                     loss = closure()
+                self._note_loss(loss)
             self.meta_step()
             return loss
+        self._adopt_new_groups()
         if self._steps_in_iteration == 0:
             with torch.no_grad():
                 self._start = [p.detach().clone() for p in self._params()]
         loss = self.inner.step(closure)
+        self._note_loss(loss)
         self._steps_in_iteration += 1
         self.inner_step_count += 1
+        self.last_outcome = StepOutcome.ACCUMULATING
         return loss
+
+    def _note_loss(self, loss: object) -> None:
+        if self.check_finite and isinstance(loss, Tensor):
+            self._losses_finite = self._losses_finite and bool(loss.detach().isfinite().all())
 
     @torch.no_grad()
     def meta_step(self) -> None:
         """θ ← θ⁰, then the meta optimizer's step on the gradient the parameters hold."""
         if self._start is None:
             raise RuntimeError("FirstOrderMAML: meta_step() before any inner step of the meta-iteration")
-        torch._foreach_copy_(self._params(), self._start)
-        self.meta_optimizer.step()
+        params = self._params()
+        torch._foreach_copy_(params[:len(self._start)], self._start)
+        bad = self._non_finite(params) if self.check_finite else None
         self._start = None
         self._steps_in_iteration = 0
+        self._losses_finite = True
+        if bad is not None:
+            drop_non_finite_state(self.inner)
+            self._skip_or_raise(bad, self.meta_step_count, "the parameters are back on θ⁰ and inner optimizer "
+                                                           "state holding non-finite values was dropped")
+            return
+        self.meta_optimizer.step()
         self.meta_step_count += 1
         if self.reset_inner_state:
             self.inner.state.clear()
+        self._stepped()
+
+    def _non_finite(self, params: list[Tensor]) -> str | None:
+        """What is not finite at the meta step (a closure loss, the meta-gradient, a buffer), or None."""
+        if not self._losses_finite:
+            return "a non-finite loss"
+        if not all_finite([p.grad for p in params if p.grad is not None]):
+            return "a non-finite meta-gradient"
+        if self.module is not None and not self._buffers_finite():
+            return "non-finite buffers"
+        return None
 
     def _state(self) -> dict[str, Any]:
-        return {"inner": self.inner.state_dict(), "meta": self.meta_optimizer.state_dict(),
+        return {"meta_optimizer": self.meta_optimizer.state_dict(),
+                "meta_optimizer_type": type(self.meta_optimizer).__qualname__,
+                "inner_steps": self.inner_steps,
                 "inner_step_count": self.inner_step_count, "meta_step_count": self.meta_step_count,
                 "steps_in_iteration": self._steps_in_iteration,
-                "start": None if self._start is None else [s.clone() for s in self._start]}
+                "start": None if self._start is None else [s.clone() for s in self._start],
+                "losses_finite": self._losses_finite}
+
+    def _check_state(self, state_dict: dict[str, Any]) -> None:
+        owner = "FirstOrderMAML"
+        self._check_equal(state_dict, "inner_steps", self.inner_steps)
+        for key in ("inner_step_count", "meta_step_count"):
+            check_saved_count(state_dict, key, owner)
+        steps = check_saved_count(state_dict, "steps_in_iteration", owner)
+        start = state_dict["start"]
+        if (start is None) != (steps == 0) or steps > self.inner_steps:
+            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {steps} into a meta-iteration "
+                             f"of {self.inner_steps}, with{'out' if start is None else ''} its θ⁰")
+        if start is not None and (not isinstance(start, list) or not all(isinstance(s, Tensor) for s in start)
+                                  or [tuple(s.shape) for s in start] != [tuple(p.shape) for p in
+                                                                         self._params()[:len(start)]]):
+            raise ValueError(f"Invalid {owner} state_dict: start (θ⁰) does not match the parameters' shapes")
+        if state_dict["meta_optimizer_type"] != type(self.meta_optimizer).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {state_dict['meta_optimizer_type']} "
+                             f"state, but the meta optimizer here is {type(self.meta_optimizer).__qualname__}")
+        check_saved_optimizer(state_dict["meta_optimizer"], self.meta_optimizer, "meta_optimizer", owner)
+        if not isinstance(state_dict["losses_finite"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: losses_finite {state_dict['losses_finite']!r} is not a bool")
 
     def _load_state(self, state_dict: dict[str, Any]) -> None:
-        # Checkpoints of the recipes' earlier FirstOrderMAML hold only "inner" and "meta", at a
-        # meta-iteration boundary: the counters start at 0 there.
-        self._require_keys(state_dict, ("inner", "meta"), "FirstOrderMAML")
-        start = state_dict.get("start")
-        steps = int(state_dict.get("steps_in_iteration", 0))
-        if (start is None) != (steps == 0) or not 0 <= steps <= self.inner_steps:
-            raise ValueError(f"Invalid FirstOrderMAML state_dict: {steps} inner steps into a meta-iteration "
-                             f"of {self.inner_steps}, with{'out' if start is None else ''} its θ⁰")
-        params = self._params()
-        if start is not None and [tuple(s.shape) for s in start] != [tuple(p.shape) for p in params]:
-            raise ValueError("Invalid FirstOrderMAML state_dict: θ⁰ does not match the parameters' shapes")
-        self.inner.load_state_dict(state_dict["inner"])
-        self.meta_optimizer.load_state_dict(state_dict["meta"])
-        self.inner_step_count = int(state_dict.get("inner_step_count", 0))
-        self.meta_step_count = int(state_dict.get("meta_step_count", 0))
-        self._steps_in_iteration = steps
-        self._start = None if start is None else [s.to(p.device, p.dtype) for s, p in zip(start, params, strict=True)]
+        self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
+        self.inner_step_count = int(state_dict["inner_step_count"])
+        self.meta_step_count = int(state_dict["meta_step_count"])
+        self._steps_in_iteration = int(state_dict["steps_in_iteration"])
+        self._losses_finite = state_dict["losses_finite"]
+        start = state_dict["start"]
+        self._start = None if start is None else \
+            [s.to(p.device, p.dtype, copy=True) for s, p in zip(start, self._params(), strict=False)]
 
     def __repr__(self) -> str:
         return (f"FirstOrderMAML(inner={type(self.inner).__name__}, inner_steps={self.inner_steps}, "

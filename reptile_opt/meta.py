@@ -13,7 +13,7 @@ schedulers' bookkeeping all see it.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import torch
@@ -25,18 +25,18 @@ from .functional import _multi_tensor_reptile_update, _single_tensor_reptile_upd
 
 __all__ = ["LerpSGD", "apply_meta_step", "is_plain_sgd"]
 
-# The options of a torch.optim.SGD param group that LerpSGD drops when it loads a plain SGD's
-# state_dict (ReptileOptimizer's default meta optimizer before LerpSGD), with their plain values.
+# The options of a torch.optim.SGD param group under which its step is the lerp (up to rounding).
 _PLAIN_SGD = {"momentum": 0, "dampening": 0, "weight_decay": 0, "nesterov": False, "maximize": False}
-_SGD_ONLY = ("fused", "differentiable")
+
+Targets = Sequence[Sequence[Tensor | None]]
 
 
 class LerpSGD(Optimizer):
     """SGD on the pseudo-gradient θ_meta − θᴸ, computed as a lerp toward θᴸ.
 
-    ``step(targets)`` moves each parameter toward its target (the explored weights θᴸ), one
-    ``lerp_`` per tensor: θ ← θ + lr·(target − θ). This is ``torch.optim.SGD(lr=lr)`` given the
-    gradient θ − target, up to rounding, with β = 1 landing exactly on θᴸ. It is
+    ``step_toward(targets)`` moves each parameter toward its target (the explored weights θᴸ),
+    one ``lerp_`` per tensor: θ ← θ + lr·(target − θ). This is ``torch.optim.SGD(lr=lr)`` given
+    the gradient θ − target, up to rounding, with β = 1 landing exactly on θᴸ. It is
     ``ReptileOptimizer``'s and ``BatchedReptile``'s default meta optimizer, built as
     ``LerpSGD(meta_weights, lr=meta_lr)``; schedule β with any LR scheduler on it.
 
@@ -46,9 +46,6 @@ class LerpSGD(Optimizer):
         foreach: one ``torch._foreach_lerp_`` per group instead of a ``lerp_`` per tensor;
             ``None`` (default) uses it wherever the group's tensors (one device, native tensor
             types) take it, CPU included: see ``reptile_opt.functional.default_foreach``.
-
-    It loads the state_dict of a plain ``torch.optim.SGD`` too (no momentum, weight decay,
-    nesterov or maximize), so checkpoints written when the default meta optimizer was SGD resume.
     """
 
     def __init__(self, params: Iterable[Tensor] | Iterable[dict[str, Any]], lr: float = 0.5, *,
@@ -57,22 +54,42 @@ class LerpSGD(Optimizer):
         if foreach is not None:
             check_bool("foreach", foreach)
         super().__init__(params, {"lr": lr, "foreach": foreach})
-        self.register_load_state_dict_pre_hook(_from_plain_sgd)
+        self._targets: Targets | None = None
 
-    @torch.no_grad()
-    def step(self, targets: Sequence[Sequence[Tensor | None]]) -> None:  # type: ignore[override]
+    def step_toward(self, targets: Targets) -> None:
         """Move every param group toward its targets: ``targets[i]`` matches group ``i``'s params.
 
         A ``None`` target leaves its parameter as it is (as a ``None`` gradient does in
-        torch.optim). The lr is read from the group when the step runs, so a step pre hook may
+        torch.optim). It runs ``step()``, so step hooks, the profiler's range and LR schedulers
+        see a step; the lr is read from the group when the step runs, so a step pre hook may
         still change it.
         """
         if len(targets) != len(self.param_groups):
-            raise ValueError(f"LerpSGD.step: {len(targets)} target lists for {len(self.param_groups)} param groups")
+            raise ValueError(f"LerpSGD.step_toward: {len(targets)} target lists for {len(self.param_groups)} "
+                             "param groups")
         for group, target in zip(self.param_groups, targets, strict=True):
+            if len(target) != len(group["params"]):
+                raise ValueError(f"LerpSGD.step_toward: {len(target)} targets for {len(group['params'])} parameters")
+        self._targets = targets
+        try:
+            self.step()
+        finally:
+            self._targets = None
+
+    @torch.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        """The lerp toward the targets ``step_toward`` gives; called on its own it has none and raises.
+
+        A closure is evaluated first (torch.optim's contract) and its loss returned.
+        """
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        if self._targets is None:
+            raise RuntimeError("LerpSGD.step: no targets to move toward; call step_toward(targets)")
+        for group, target in zip(self.param_groups, self._targets, strict=True):
             params = group["params"]
-            if len(target) != len(params):
-                raise ValueError(f"LerpSGD.step: {len(target)} targets for {len(params)} parameters")
             if any(t is None for t in target):
                 params = [p for p, t in zip(params, target, strict=True) if t is not None]
                 target = [t for t in target if t is not None]
@@ -82,20 +99,8 @@ class LerpSGD(Optimizer):
             if foreach is None:
                 foreach = default_foreach(params)
             update = _multi_tensor_reptile_update if foreach else _single_tensor_reptile_update
-            update(params, list(target), float(group["lr"]))
-
-
-def _from_plain_sgd(optimizer: Optimizer, state_dict: dict[str, Any]) -> dict[str, Any]:
-    """A plain SGD's state_dict, as LerpSGD's: its groups keep their lr (and scheduler keys)."""
-    groups = []
-    for group in state_dict["param_groups"]:
-        if any(key in group and group[key] != plain for key, plain in _PLAIN_SGD.items()):
-            options = {k: group[k] for k in _PLAIN_SGD if k in group}
-            raise ValueError(f"Invalid LerpSGD state_dict: it holds an SGD with {options}, which is not a lerp")
-        groups.append({k: v for k, v in group.items() if k not in _PLAIN_SGD and k not in _SGD_ONLY})
-    for group in groups:
-        group.setdefault("foreach", None)
-    return {**state_dict, "param_groups": groups}
+            update(params, list(target), float(group["lr"]))  # type: ignore[arg-type]
+        return loss
 
 
 def is_plain_sgd(optimizer: Optimizer) -> bool:
@@ -122,7 +127,7 @@ def apply_meta_step(
     afterwards. Either way the step is ``meta_optimizer.step``, with its hooks.
     """
     if isinstance(meta_optimizer, LerpSGD):
-        meta_optimizer.step([_aligned(group["params"], meta, target) for group, meta, target
+        meta_optimizer.step_toward([_aligned(group["params"], meta, target) for group, meta, target
                              in zip(meta_optimizer.param_groups, meta_groups, target_groups, strict=True)])
         return
     for meta, target in zip(meta_groups, target_groups, strict=True):

@@ -12,20 +12,19 @@ interpolation
 from __future__ import annotations
 
 import contextlib
-import numbers
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+from torch.distributed import ProcessGroup
 from torch.optim import Optimizer
 from torch.utils.hooks import RemovableHandle
 
 from ._checks import (
     check_bool,
     check_built_meta_optimizer,
-    check_choice,
     check_count,
     check_meta_optimizer_factory,
     check_rate,
@@ -41,9 +40,15 @@ from ._tensors import (
     meta_dtype,
     regroup,
 )
-from ._wrapper import WrappedOptimizer, check_inner, wrapped_chain
+from ._wrapper import (
+    StepOutcome,
+    WrappedOptimizer,
+    check_inner,
+    check_saved_count,
+    check_saved_optimizer,
+    wrapped_chain,
+)
 from .distributed import all_reduce_mean, check_process_group
-from .errors import NonFiniteError
 from .functional import all_finite, default_foreach, found_non_finite_
 from .meta import LerpSGD, apply_meta_step, is_plain_sgd
 
@@ -51,7 +56,6 @@ __all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
 
 MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 MetaStepHook = Callable[["ReptileOptimizer"], None]
-NONFINITE_POLICIES = ("raise", "skip")
 
 
 class ReptileOptimizer(WrappedOptimizer):
@@ -79,9 +83,9 @@ class ReptileOptimizer(WrappedOptimizer):
             and on CPU they save a Python dispatch per tensor.
         on_nonfinite: what a non-finite loss or explored weight does at the meta step:
             ``"raise"`` a ``NonFiniteError``, or ``"skip"`` the meta-iteration (optax's
-            ``apply_if_finite``) and count it in ``skipped_meta_steps``. Either way the model
-            is put back on the untouched meta weights and inner optimizer state holding
-            non-finite values is dropped, so training can go on.
+            ``apply_if_finite``) and count it in ``skipped_steps``. Either way the model is put
+            back on the untouched meta weights, inner optimizer state holding non-finite values
+            is dropped and, given ``module``, its buffers are put back, so training can go on.
         check_finite: check the losses and explored weights at all: GradScaler's inf check
             (``torch._amp_foreach_non_finite_check_and_unscale_`` at scale 1, one multi-tensor
             pass) and one host sync per meta step. ``False`` makes the meta step the bare lerp.
@@ -102,12 +106,25 @@ class ReptileOptimizer(WrappedOptimizer):
             check runs on the average, and the closure-loss flags are combined over the
             group in the same all-reduce, so all ranks raise or skip together. Inner
             optimizer state and buffers stay per rank.
+        module: the model being trained. Its buffers (BatchNorm running statistics) are saved
+            at the start of each meta-iteration, checked for non-finite values at the meta
+            step, and put back when a meta-iteration is skipped or raises: a NaN batch's forward
+            pass has written them before ``step()`` could see its loss. Without it, buffers are
+            not checked or restored.
+
+    ``last_outcome`` says what the last ``step()`` did: ``StepOutcome.ACCUMULATING`` (an inner
+    step), ``STEPPED`` (the meta step was taken) or ``SKIPPED``. The wrapper contract
+    (param groups, the non-finite policy, the versioned state_dict) is ``WrappedOptimizer``'s.
 
     Call ``step()`` once per inner step; every ``inner_steps``-th call also does the meta step.
     Buffers (BatchNorm running statistics) are not meta-learned: they follow the inner
     trajectory. Parameters with ``requires_grad=False`` sit out the meta step: they are neither
     interpolated nor reset, and their meta copy follows them.
     """
+
+    STATE_KEYS = ("meta_optimizer", "meta_optimizer_type", "meta_weights", "inner_steps", "inner_step_count",
+                  "meta_step_count", "steps_in_iteration", "losses_finite")
+    UPDATE = "meta step"
 
     def __init__(
         self,
@@ -121,8 +138,9 @@ class ReptileOptimizer(WrappedOptimizer):
         on_nonfinite: str = "raise",
         check_finite: bool = True,
         max_consecutive_skips: int = 10,
-        process_group: Any = None,
+        process_group: ProcessGroup | None = None,
         master_weights: bool = False,
+        module: nn.Module | None = None,
     ) -> None:
         check_inner(inner)
         if any(isinstance(o, ReptileOptimizer) for o in wrapped_chain(inner)):
@@ -136,14 +154,11 @@ class ReptileOptimizer(WrappedOptimizer):
         check_bool("reset_inner_state", reset_inner_state)
         if foreach is not None:
             check_bool("foreach", foreach)
-        check_choice("on_nonfinite", on_nonfinite, NONFINITE_POLICIES)
-        check_bool("check_finite", check_finite)
         check_bool("master_weights", master_weights)
-        max_consecutive_skips = check_count("max_consecutive_skips", max_consecutive_skips)
-        if on_nonfinite == "skip" and not check_finite:
-            raise ValueError("Invalid on_nonfinite: 'skip' needs check_finite=True")
         if process_group is not None:
             check_process_group(process_group)
+        super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
+                         max_consecutive_skips=max_consecutive_skips, module=module)
 
         meta_groups = [meta_copy(group["params"], master_weights) for group in inner.param_groups]
         meta_param_groups = [{"params": weights} for weights in meta_groups]
@@ -158,9 +173,6 @@ class ReptileOptimizer(WrappedOptimizer):
         self.inner_steps = inner_steps
         self.reset_inner_state = reset_inner_state
         self.foreach = foreach
-        self.on_nonfinite = on_nonfinite
-        self.check_finite = check_finite
-        self.max_consecutive_skips = max_consecutive_skips
         self.process_group = process_group
         self.master_weights = master_weights
         self.meta_optimizer = meta
@@ -170,18 +182,10 @@ class ReptileOptimizer(WrappedOptimizer):
         self._meta_layout: Layout | None = None
         self.inner_step_count = 0
         self.meta_step_count = 0
-        self.skipped_meta_steps = 0
-        self._consecutive_skips = 0
         self._steps_in_iteration = 0
         self._losses_finite: Tensor | None = None  # running AND over this iteration's losses
         self._meta_step_pre_hooks: OrderedDict[int, MetaStepHook] = OrderedDict()
         self._meta_step_post_hooks: OrderedDict[int, MetaStepHook] = OrderedDict()
-        super().__init__(inner)
-
-    def add_param_group(self, param_group: dict[str, Any]) -> None:
-        """Add a param group to the inner optimizer, with its meta weights in a new meta group."""
-        super().add_param_group(param_group)
-        self._adopt_new_groups()
 
     def meta_parameters(self) -> Iterator[Tensor]:
         """The meta weights θ_meta, in the order of the inner optimizer's parameters."""
@@ -294,6 +298,9 @@ class ReptileOptimizer(WrappedOptimizer):
             if found is not None and bool(found):
                 self._non_finite(explored, meta_flat, foreach, "non-finite weights")
                 return
+            if self.module is not None and not self._buffers_finite():
+                self._non_finite(explored, meta_flat, foreach, "non-finite buffers")
+                return
 
         apply_meta_step(self.meta_optimizer, meta_groups, target_groups)
         copy_(explored, meta_flat, foreach)
@@ -301,6 +308,7 @@ class ReptileOptimizer(WrappedOptimizer):
         self._count_meta_step()
         for hook in list(self._meta_step_post_hooks.values()):
             hook(self)
+        self._stepped()  # after the hooks: what they leave in the buffers is the next iteration's start
 
     # --- internals ------------------------------------------------------------------------
     #
@@ -316,6 +324,7 @@ class ReptileOptimizer(WrappedOptimizer):
         """Count the inner step (and AND its loss's finiteness in); is the meta step due?"""
         self.inner_step_count += 1
         self._steps_in_iteration += 1
+        self.last_outcome = StepOutcome.ACCUMULATING
         if loss_finite is not None:
             self._losses_finite = loss_finite if self._losses_finite is None else self._losses_finite & loss_finite
         return self._steps_in_iteration >= self.inner_steps
@@ -328,7 +337,6 @@ class ReptileOptimizer(WrappedOptimizer):
     @eager
     def _count_meta_step(self) -> None:
         self.meta_step_count += 1
-        self._consecutive_skips = 0
         self._end_iteration()
         if self.reset_inner_state:
             self.inner.state.clear()
@@ -357,22 +365,16 @@ class ReptileOptimizer(WrappedOptimizer):
             return self.foreach
         return uniform and self._meta_layout is not None and self._meta_layout[1]
 
+    def _adopt_group(self, index: int, group: dict[str, Any]) -> None:
+        """A new group's meta weights, in a new group of the meta optimizer."""
+        weights = meta_copy(group["params"], self.master_weights)
+        self._meta_groups.append(weights)
+        self._meta_layout = None
+        self.meta_optimizer.add_param_group({"params": weights})
+
     def _adopt_new_groups(self) -> None:
-        """Give groups added through ``opt.inner.add_param_group`` meta weights and a meta group."""
-        groups = self.inner.param_groups
-        if self.param_groups is not groups:  # the inner optimizer was reloaded on its own
-            self.param_groups, self.state = groups, self.inner.state
-        if len(groups) < len(self._meta_groups):
-            raise RuntimeError(
-                f"ReptileOptimizer: the inner optimizer has {len(groups)} param groups, but "
-                f"{len(self._meta_groups)} have meta weights; param groups cannot be removed"
-            )
-        for group in groups[len(self._meta_groups):]:
-            weights = meta_copy(group["params"], self.master_weights)
-            self._meta_groups.append(weights)
-            self._meta_layout = None
-            self.meta_optimizer.add_param_group({"params": weights})
-        for i, (group, weights) in enumerate(zip(groups, self._meta_groups, strict=True)):
+        super()._adopt_new_groups()
+        for i, (group, weights) in enumerate(zip(self.inner.param_groups, self._meta_groups, strict=True)):
             if len(group["params"]) != len(weights):
                 raise RuntimeError(
                     f"ReptileOptimizer: param group {i} now has {len(group['params'])} parameters "
@@ -446,95 +448,60 @@ class ReptileOptimizer(WrappedOptimizer):
         copy_(explored, meta, foreach)
         self._end_iteration()
         drop_non_finite_state(self.inner)
-        if self.on_nonfinite == "skip" and self._consecutive_skips < self.max_consecutive_skips:
-            self.skipped_meta_steps += 1
-            self._consecutive_skips += 1
-            return
-        limit = ""
-        if self.on_nonfinite == "skip":
-            limit = f" after {self._consecutive_skips} consecutive skipped meta steps"
-            self._consecutive_skips = 0
-        raise NonFiniteError(
-            f"ReptileOptimizer: {what} reached meta step {self.meta_step_count + 1}{limit}; the meta "
-            "weights are untouched, the model was put back on them and inner optimizer state "
-            "holding non-finite values was dropped"
-        )
+        self._skip_or_raise(what, self.meta_step_count,
+                            "the meta weights are untouched, the model was put back on them and inner "
+                            "optimizer state holding non-finite values was dropped")
 
     # --- state_dict ----------------------------------------------------------------------
 
     def _state(self) -> dict[str, Any]:
-        self._adopt_new_groups()
         self._follow_params()
         flag = None if self._losses_finite is None else bool(self._losses_finite)
         return {
-            "inner": self.inner.state_dict(),
             "meta_optimizer": self.meta_optimizer.state_dict(),
+            "meta_optimizer_type": type(self.meta_optimizer).__qualname__,
             "meta_weights": [list(weights) for weights in self._meta_groups],
             "inner_steps": self.inner_steps,
             "inner_step_count": self.inner_step_count,
             "meta_step_count": self.meta_step_count,
             "steps_in_iteration": self._steps_in_iteration,
-            "skipped_meta_steps": self.skipped_meta_steps,
-            "consecutive_skips": self._consecutive_skips,
             "losses_finite": flag,
-            "inner_type": type(self.inner).__qualname__,
-            "meta_optimizer_type": type(self.meta_optimizer).__qualname__,
         }
 
-    def _load_state(self, state_dict: dict[str, Any]) -> None:
-        if "meta_weights" not in state_dict and "meta_params" in state_dict:  # earlier versions' key
-            state_dict = {**state_dict, "meta_weights": state_dict["meta_params"]}
-        keys = ("inner", "meta_optimizer", "meta_weights", "inner_step_count", "meta_step_count",
-                "steps_in_iteration")
-        self._require_keys(state_dict, keys, "ReptileOptimizer")
-        self._adopt_new_groups()
+    def _check_state(self, state_dict: dict[str, Any]) -> None:
+        owner = "ReptileOptimizer"
         self._follow_params()
-        # Everything is checked before anything changes.
+        self._check_equal(state_dict, "inner_steps", self.inner_steps)
+        counts = {key: check_saved_count(state_dict, key, owner)
+                  for key in ("inner_step_count", "meta_step_count", "steps_in_iteration")}
+        if counts["steps_in_iteration"] >= self.inner_steps:
+            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
+                             f"must be below inner_steps {self.inner_steps}")
+        if counts["steps_in_iteration"] > counts["inner_step_count"]:
+            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
+                             f"exceeds inner_step_count {counts['inner_step_count']}")
+        flag = state_dict["losses_finite"]
+        if flag is not None and not isinstance(flag, bool):
+            raise ValueError(f"Invalid {owner} state_dict: losses_finite {flag!r} is not a bool")
+        if state_dict["meta_optimizer_type"] != type(self.meta_optimizer).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {state_dict['meta_optimizer_type']} "
+                             f"state, but the meta optimizer here is {type(self.meta_optimizer).__qualname__}")
+        check_saved_optimizer(state_dict["meta_optimizer"], self.meta_optimizer, "meta_optimizer", owner)
         saved = state_dict["meta_weights"]
         _check_saved_weights(saved, self._meta_groups)
-        inner_steps = _saved_count(state_dict, "inner_steps", self.inner_steps, minimum=1)
-        counts = {key: _saved_count(state_dict, key, 0) for key in
-                  ("inner_step_count", "meta_step_count", "steps_in_iteration",
-                   "skipped_meta_steps", "consecutive_skips")}
-        if counts["steps_in_iteration"] >= inner_steps:
-            raise ValueError(
-                f"Invalid ReptileOptimizer state_dict: steps_in_iteration "
-                f"{counts['steps_in_iteration']} must be below inner_steps {inner_steps}"
-            )
-        if counts["steps_in_iteration"] > counts["inner_step_count"]:
-            raise ValueError(
-                f"Invalid ReptileOptimizer state_dict: steps_in_iteration "
-                f"{counts['steps_in_iteration']} exceeds inner_step_count {counts['inner_step_count']}"
-            )
-        flag = state_dict.get("losses_finite")
-        if flag is not None and not isinstance(flag, bool):
-            raise ValueError(f"Invalid ReptileOptimizer state_dict: losses_finite {flag!r} is not a bool")
-        for key, optimizer in (("inner_type", self.inner), ("meta_optimizer_type", self.meta_optimizer)):
-            saved_type = state_dict.get(key)
-            if saved_type is not None and saved_type != type(optimizer).__qualname__ \
-                    and not (saved_type == "SGD" and isinstance(optimizer, LerpSGD)):  # the old default
-                raise ValueError(
-                    f"Invalid ReptileOptimizer state_dict: it holds {saved_type} state for the "
-                    f"{key.removesuffix('_type').replace('_', ' ')}, which here is "
-                    f"{type(optimizer).__qualname__}"
-                )
-        _check_group_sizes(state_dict["inner"], self.inner, "inner")
-        _check_group_sizes(state_dict["meta_optimizer"], self.meta_optimizer, "meta_optimizer")
         if not all_finite([t for g in saved for t in g]):
-            raise ValueError("Invalid ReptileOptimizer state_dict: its meta weights are not all finite")
+            raise ValueError(f"Invalid {owner} state_dict: meta_weights are not all finite")
 
-        self.inner.load_state_dict(state_dict["inner"])
+    def _load_state(self, state_dict: dict[str, Any]) -> None:
         self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
         with torch.no_grad():
-            for saved_group, weights in zip(saved, self._meta_groups, strict=True):
+            for saved_group, weights in zip(state_dict["meta_weights"], self._meta_groups, strict=True):
                 for src, dst in zip(saved_group, weights, strict=True):
                     dst.copy_(src)
-        self.inner_steps = inner_steps  # saved hyperparameters win, as in torch.optim
-        self.inner_step_count = counts["inner_step_count"]
-        self.meta_step_count = counts["meta_step_count"]
-        self._steps_in_iteration = counts["steps_in_iteration"]
-        self.skipped_meta_steps = counts["skipped_meta_steps"]
-        self._consecutive_skips = counts["consecutive_skips"]
+        self.inner_step_count = int(state_dict["inner_step_count"])
+        self.meta_step_count = int(state_dict["meta_step_count"])
+        self._steps_in_iteration = int(state_dict["steps_in_iteration"])
+        flag = state_dict["losses_finite"]
         self._losses_finite = None if flag is None else torch.tensor(flag)
 
     def __repr__(self) -> str:
@@ -561,23 +528,3 @@ def _check_saved_weights(saved: Any, meta_groups: list[list[Tensor]]) -> None:
                     "Invalid ReptileOptimizer state_dict: a meta weight of shape "
                     f"{shape} does not match {tuple(dst.shape)}"
                 )
-
-
-def _saved_count(state_dict: dict[str, Any], key: str, default: int, minimum: int = 0) -> int:
-    value = state_dict.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"Invalid ReptileOptimizer state_dict: {key} {value!r} is not an int ≥ {minimum}")
-    return int(value)
-
-
-def _check_group_sizes(saved: Any, optimizer: Optimizer, what: str) -> None:
-    groups = saved.get("param_groups") if isinstance(saved, dict) else None
-    if not isinstance(groups, list) or "state" not in saved:
-        raise ValueError(f"Invalid ReptileOptimizer state_dict: {what} is not an optimizer state_dict")
-    saved_sizes = [len(g["params"]) for g in groups]
-    sizes = [len(g["params"]) for g in optimizer.param_groups]
-    if saved_sizes != sizes:
-        raise ValueError(
-            f"Invalid ReptileOptimizer state_dict: {what} param group sizes {saved_sizes} do not "
-            f"match this optimizer's {sizes}"
-        )

@@ -165,7 +165,7 @@ def all_phases(rank, out_dir):
     net = model()
     opt = local_opt(net, on_nonfinite="skip")
     run_steps(net, opt, batches, 0, LOCAL_ITERATIONS * STEPS, poison={STEPS + 1} if rank == 1 else ())
-    out["skip"] = ([p.detach() for p in net.parameters()], opt.skipped_meta_steps, opt.meta_step_count)
+    out["skip"] = ([p.detach() for p in net.parameters()], opt.skipped_steps, opt.meta_step_count)
 
     # A NaN closure loss on rank 0 only: both ranks raise, with the model on the meta weights.
     net = model()

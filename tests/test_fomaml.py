@@ -10,7 +10,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from reptile_opt import FirstOrderMAML
+from reptile_opt import FirstOrderMAML, ReptileOptimizer
 
 
 def _linear(seed: int = 0) -> torch.nn.Linear:
@@ -126,16 +126,21 @@ def test_resume_mid_iteration_is_bit_identical():
     assert (again.inner_step_count, again.meta_step_count) == (ref_opt.inner_step_count, ref_opt.meta_step_count)
 
 
-def test_old_recipe_checkpoint_format_loads():
-    """Checkpoints of the recipes' former FirstOrderMAML held {"inner", "meta"} at a boundary."""
+def test_a_state_dict_of_another_kind_or_layout_is_refused_before_anything_changes():
     model = _linear()
-    inner, meta = torch.optim.SGD(model.parameters(), lr=0.1), torch.optim.SGD(model.parameters(), lr=0.2)
     opt = FirstOrderMAML(torch.optim.SGD(model.parameters(), lr=0.1), 2,
                          meta_optimizer=functools.partial(torch.optim.SGD, lr=0.2))
-    opt.load_state_dict({"inner": inner.state_dict(), "meta": meta.state_dict()})
+    inner = torch.optim.SGD(model.parameters(), lr=0.1)
+    with pytest.raises(ValueError, match="no 'kind'"):  # the recipes' former {"inner", "meta"} format
+        opt.load_state_dict({"inner": inner.state_dict(), "meta": inner.state_dict()})
+    with pytest.raises(ValueError, match="inner_steps 3, but this optimizer's is 2"):
+        opt.load_state_dict(FirstOrderMAML(torch.optim.SGD(model.parameters(), lr=0.1), 3).state_dict())
+    with pytest.raises(ValueError, match="kind: it is a ReptileOptimizer's"):
+        opt.load_state_dict(ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 2).state_dict())
+    other = torch.nn.Linear(3, 2)
+    with pytest.raises(ValueError, match="param_shapes"):
+        opt.load_state_dict(FirstOrderMAML(torch.optim.SGD(other.parameters(), lr=0.1), 2).state_dict())
     assert (opt.meta_step_count, opt.in_query_step) == (0, False)
-    with pytest.raises(ValueError, match="missing keys"):
-        opt.load_state_dict({"inner": inner.state_dict()})
 
 
 @pytest.mark.parametrize("kwargs, error, message", [

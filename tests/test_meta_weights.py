@@ -229,4 +229,4 @@ def test_a_skipped_meta_iteration_does_not_update_the_average():
     opt.zero_grad()
     (mse(model(x), y) * float("nan")).backward()
     opt.step()
-    assert opt.skipped_meta_steps == 1 and opt.meta_step_count == 1 and swa.n_averaged.item() == 1
+    assert opt.skipped_steps == 1 and opt.meta_step_count == 1 and swa.n_averaged.item() == 1

@@ -78,10 +78,10 @@ def test_skip_policy_skips_counts_and_goes_on():
     meta = [s.clone() for s in opt.meta_parameters()]
     train(model, opt, 1)
     poisoned_step(model, opt)  # no error
-    assert (opt.meta_step_count, opt.skipped_meta_steps) == (1, 1)
+    assert (opt.meta_step_count, opt.skipped_steps) == (1, 1)
     assert same(meta, model.parameters()) and same(meta, opt.meta_parameters())
     train(model, opt, 2, seed=3)
-    assert (opt.meta_step_count, opt.skipped_meta_steps) == (2, 1)
+    assert (opt.meta_step_count, opt.skipped_steps) == (2, 1)
     assert not same(meta, model.parameters())
 
 
@@ -94,12 +94,12 @@ def test_skip_policy_raises_after_max_consecutive_skips_and_a_good_step_resets_t
     train(model, opt, 1)  # a good meta step: the count starts again
     poisoned_step(model, opt)
     poisoned_step(model, opt)
-    assert opt.skipped_meta_steps == 4
+    assert opt.skipped_steps == 4
     with pytest.raises(NonFiniteError, match="after 2 consecutive skipped meta steps"):
         poisoned_step(model, opt)
     assert same(model.parameters(), opt.meta_parameters())
     poisoned_step(model, opt)  # after the error the count starts again
-    assert opt.skipped_meta_steps == 5
+    assert opt.skipped_steps == 5
 
 
 def test_consecutive_skips_survive_a_checkpoint(tmp_path):
@@ -114,7 +114,7 @@ def test_consecutive_skips_survive_a_checkpoint(tmp_path):
     torch.save(opt.state_dict(), tmp_path / "o.pt")
     model2, opt2 = make()
     opt2.load_state_dict(torch.load(tmp_path / "o.pt", weights_only=True))
-    assert opt2.skipped_meta_steps == 2
+    assert opt2.skipped_steps == 2
     with pytest.raises(NonFiniteError, match="consecutive"):
         poisoned_step(model2, opt2)
 
@@ -241,27 +241,25 @@ def trained(inner_steps=3, steps=4, meta=None, inner=torch.optim.SGD):
     return model, opt
 
 
-def test_the_saved_inner_steps_win():
+def test_a_checkpoint_of_another_inner_steps_is_refused():
+    """inner_steps fixes the trajectory (where the meta steps fall): a checkpoint of another is refused."""
     _, saved = trained(inner_steps=3, steps=4)
     model, opt = trained(inner_steps=2, steps=0)
-    opt.load_state_dict(saved.state_dict())
-    assert opt.inner_steps == 3
-    train(model, opt, 1)
-    assert opt.meta_step_count == 1  # one step into the iteration: two more to go
-    train(model, opt, 1)
-    assert opt.meta_step_count == 2
+    with pytest.raises(ValueError, match="inner_steps 3, but this optimizer's is 2"):
+        opt.load_state_dict(saved.state_dict())
+    assert (opt.inner_steps, opt.inner_step_count) == (2, 0)
 
 
 @pytest.mark.parametrize(
     "edit, message",
     [
         (lambda sd: sd.update(steps_in_iteration=3), "steps_in_iteration 3 must be below inner_steps 3"),
-        (lambda sd: sd.update(inner_steps=1), "steps_in_iteration 1 must be below inner_steps 1"),
+        (lambda sd: sd.update(inner_steps=1), "inner_steps 1, but this optimizer's is 3"),
         (lambda sd: sd.update(meta_step_count=-1), "meta_step_count -1"),
         (lambda sd: sd.update(inner_step_count=0), "exceeds inner_step_count 0"),
-        (lambda sd: sd.update(skipped_meta_steps=1.5), "skipped_meta_steps 1.5"),
+        (lambda sd: sd.update(skipped_steps=1.5), "skipped_steps 1.5"),
         (lambda sd: sd.update(inner_steps=0), "inner_steps 0"),
-        (lambda sd: sd["meta_weights"][0][1].fill_(float("nan")), "meta weights are not all finite"),
+        (lambda sd: sd["meta_weights"][0][1].fill_(float("nan")), "meta_weights are not all finite"),
         (lambda sd: sd.update(losses_finite="yes"), "losses_finite"),
     ],
 )
@@ -281,22 +279,28 @@ def test_inconsistent_checkpoints_are_refused_before_anything_changes(edit, mess
 def test_a_meta_optimizer_state_of_another_kind_is_refused():
     _, with_adam = trained(meta=functools.partial(torch.optim.Adam, lr=0.01))
     _, opt = trained(steps=0)
-    with pytest.raises(ValueError, match="Adam state for the meta optimizer, which here is LerpSGD"):
+    with pytest.raises(ValueError, match="meta_optimizer_type Adam state, but the meta optimizer here is LerpSGD"):
         opt.load_state_dict(with_adam.state_dict())
     _, adam_inner = trained(inner=torch.optim.Adam)
-    with pytest.raises(ValueError, match="Adam state for the inner, which here is SGD"):
+    with pytest.raises(ValueError, match="inner_type Adam state, but the inner optimizer here is SGD"):
         opt.load_state_dict(adam_inner.state_dict())
 
 
-def test_a_checkpoint_from_before_the_new_keys_still_loads():
+@pytest.mark.parametrize("edit, message", [
+    (lambda sd: sd.pop("version"), "version None; this reptile_opt reads version 1"),
+    (lambda sd: sd.update(version=2), "version 2"),
+    (lambda sd: sd.pop("kind"), "no 'kind'"),
+    (lambda sd: sd.update(kind="GradientAccumulation"), "kind: it is a GradientAccumulation's"),
+    (lambda sd: sd.pop("skipped_steps"), r"missing keys \['skipped_steps'\]"),
+])
+def test_a_state_dict_of_another_kind_version_or_shape_is_refused(edit, message):
     _, saved = trained()
     sd = saved.state_dict()
-    for key in ("skipped_meta_steps", "consecutive_skips", "losses_finite", "inner_type",
-                "meta_optimizer_type", "inner_steps"):
-        del sd[key]
+    edit(sd)
     _, opt = trained(steps=0)
-    opt.load_state_dict(sd)
-    assert (opt.inner_step_count, opt.meta_step_count) == (4, 1)
+    with pytest.raises(ValueError, match=message):
+        opt.load_state_dict(sd)
+    assert opt.inner_step_count == 0
 
 
 # --- arguments -------------------------------------------------------------------------------
@@ -369,9 +373,8 @@ def test_meta_optimizer_step_hooks_fire_on_the_lerp_path():
     train(model, opt, 6)
     meta = opt.meta_optimizer
     assert [(event, o, k) for event, o, _, k in calls] == [("pre", meta, {}), ("post", meta, {})] * 3
-    # torch's step wrapper hands the hooks the call's arguments: the optimizer and θᴸ per group
-    (_, _, args, _) = calls[0]
-    assert args[0] is meta and [len(targets) for targets in args[1]] == [len(list(model.parameters()))]
+    (_, _, args, _) = calls[0]  # torch's step wrapper hands the hooks the call's arguments: none but the optimizer
+    assert args == (meta,)
 
 
 def test_global_optimizer_hooks_see_the_meta_step():

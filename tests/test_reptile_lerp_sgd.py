@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 from hypothesis import given
+from hypothesis import strategies as st
 
 import reptile_opt
 from reptile_opt import LerpSGD, ReptileOptimizer
@@ -30,16 +31,17 @@ def train(model, opt, steps, seed=0):
         opt.step()
 
 
-@given(params=rst.param_lists(dtype=rst.float_dtypes()), lr=rst.meta_lrs())
-def test_step_is_the_lerp_and_sgd_on_the_pseudo_gradient(params, lr):
+@given(params=rst.param_lists(dtype=rst.float_dtypes()), lr=rst.meta_lrs(), seed=st.integers(0, 2**32 - 1))
+def test_step_is_the_lerp_and_sgd_on_the_pseudo_gradient(params, lr, seed):
     weights = [p.detach().clone() for p in params]
-    targets = [torch.randn_like(w) for w in weights]
+    generator = torch.Generator().manual_seed(seed)
+    targets = [torch.randn(w.shape, dtype=w.dtype, generator=generator) for w in weights]
     expected = [torch.lerp(w, t, lr) for w, t in zip(weights, targets, strict=True)]
     sgd_weights = [w.clone().requires_grad_() for w in weights]
     for w, t in zip(sgd_weights, targets, strict=True):
         w.grad = w.detach() - t
     torch.optim.SGD(sgd_weights, lr=lr).step()
-    LerpSGD(weights, lr=lr).step([targets])
+    LerpSGD(weights, lr=lr).step_toward([targets])
     for w, e, s in zip(weights, expected, sgd_weights, strict=True):
         assert torch.equal(w, e)
         tol = 1e-6 if w.dtype == torch.float32 else 1e-14
@@ -49,12 +51,14 @@ def test_step_is_the_lerp_and_sgd_on_the_pseudo_gradient(params, lr):
 def test_none_targets_leave_their_parameters_and_mismatches_are_refused():
     a, b = torch.zeros(2), torch.zeros(3)
     opt = LerpSGD([a, b], lr=0.5)
-    opt.step([[torch.ones(2), None]])
+    opt.step_toward([[torch.ones(2), None]])
     assert torch.equal(a, torch.full((2,), 0.5)) and torch.equal(b, torch.zeros(3))
     with pytest.raises(ValueError, match="1 targets for 2 parameters"):
-        opt.step([[torch.ones(2)]])
+        opt.step_toward([[torch.ones(2)]])
     with pytest.raises(ValueError, match="2 target lists for 1 param groups"):
-        opt.step([[], []])
+        opt.step_toward([[], []])
+    with pytest.raises(RuntimeError, match="no targets to move toward; call step_toward"):
+        opt.step()  # Optimizer.step()'s signature: the targets come through step_toward
     with pytest.raises(ValueError, match="Invalid lr: -1.0"):
         LerpSGD([a], lr=-1.0)
 
@@ -89,50 +93,15 @@ def test_a_meta_step_before_the_scheduler_is_seen_by_its_bookkeeping():
     assert not getattr(opt.meta_optimizer, "_opt_called", False)
 
 
-def test_state_dict_round_trip_and_a_plain_sgd_state_loads():
+def test_state_dict_round_trip():
     weights = [torch.zeros(3)]
     opt = LerpSGD(weights, lr=0.3)
     sched = torch.optim.lr_scheduler.StepLR(opt, 1, gamma=0.5)
-    opt.step([[torch.ones(3)]])
+    opt.step_toward([[torch.ones(3)]])
     sched.step()
     clone = LerpSGD([torch.zeros(3)], lr=0.9)
     clone.load_state_dict(copy.deepcopy(opt.state_dict()))
     assert clone.param_groups[0]["lr"] == pytest.approx(0.15)
-    old = torch.optim.SGD([torch.zeros(3)], lr=0.25).state_dict()  # the default until LerpSGD
-    clone.load_state_dict(old)
-    assert clone.param_groups[0]["lr"] == 0.25 and "momentum" not in clone.param_groups[0]
-    with pytest.raises(ValueError, match="not a lerp"):
-        clone.load_state_dict(torch.optim.SGD([torch.zeros(3)], lr=0.1, momentum=0.9).state_dict())
-
-
-def as_saved_before_the_rename(state_dict, meta_lr):
-    """A ReptileOptimizer state_dict as earlier versions wrote it: "meta_params", an SGD meta optimizer."""
-    old = {k: v for k, v in state_dict.items() if k != "meta_weights"}
-    old["meta_params"] = state_dict["meta_weights"]
-    weights = [w.clone() for g in state_dict["meta_weights"] for w in g]
-    old["meta_optimizer"] = torch.optim.SGD(weights, lr=meta_lr).state_dict()
-    old["meta_optimizer_type"] = "SGD"
-    return old
-
-
-def test_a_checkpoint_in_the_old_format_resumes_bit_exactly(tmp_path):
-    model = small_model()
-    opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9), 3, 0.5)
-    train(model, opt, 4)  # mid-iteration
-    path = tmp_path / "old.pt"
-    torch.save({"model": model.state_dict(), "opt": as_saved_before_the_rename(opt.state_dict(), 0.5)}, path)
-    assert "meta_params" in torch.load(path, weights_only=True)["opt"]
-
-    resumed = small_model(seed=3)
-    resumed_opt = ReptileOptimizer(torch.optim.SGD(resumed.parameters(), lr=0.1, momentum=0.9), 3, 0.5)
-    ckpt = torch.load(path, weights_only=True)
-    resumed.load_state_dict(ckpt["model"])
-    resumed_opt.load_state_dict(ckpt["opt"])
-    train(model, opt, 5, seed=10)
-    train(resumed, resumed_opt, 5, seed=10)
-    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), resumed.parameters(), strict=True))
-    assert (resumed_opt.meta_step_count, resumed_opt.inner_step_count) == (3, 9)
-    assert set(resumed_opt.state_dict()) >= {"meta_weights"} and "meta_params" not in resumed_opt.state_dict()
 
 
 def test_an_explicit_sgd_meta_optimizer_steps_on_the_pseudo_gradient():

@@ -114,7 +114,7 @@ def test_mixed_dtype_models_keep_the_guarantee(dtypes, policy):
             quadratic_steps(opt, params, targets, 1, poison=params[-1])
     else:
         quadratic_steps(opt, params, targets, 1, poison=params[-1])
-        assert opt.skipped_meta_steps == 1
+        assert opt.skipped_steps == 1
     assert all(torch.equal(m, s) and torch.equal(m, p)
                for m, s, p in zip(meta, opt.meta_parameters(), params, strict=True))
     quadratic_steps(opt, params, targets, 2)  # and it goes on

@@ -285,9 +285,9 @@ def test_load_state_dict_refuses_a_mismatched_checkpoint():
     model = small_model()
     opt = ReptileOptimizer(sgd_over(model), 2)
     other = ReptileOptimizer(torch.optim.SGD(model[0].parameters(), lr=0.1), 2)
-    with pytest.raises(ValueError, match="meta_weights group sizes"):
+    with pytest.raises(ValueError, match="param_shapes"):
         opt.load_state_dict(other.state_dict())
-    with pytest.raises(ValueError, match="missing keys"):
+    with pytest.raises(ValueError, match="no 'kind'"):
         opt.load_state_dict({"inner": {}})
 
 

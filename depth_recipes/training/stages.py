@@ -4,8 +4,9 @@ A recipe's :class:`~depth_recipes.recipes.Stage` is data (a name, a kind, epochs
 :func:`stage_runner` gives the object that trains it: :class:`SupervisedStage` (AdamW/Adam/SGD,
 an LR schedule, gradient accumulation), :class:`ReptileStage` (``ReptileOptimizer`` over
 ``FineGrainedTasks``) or :class:`FirstOrderMAMLStage` (``FirstOrderMAML`` on support/query
-halves of each batch). Each yields one logged row per update; the trainer around them is the
-same for all.
+halves of each batch). Each yields one logged row per update attempt, with ``skipped`` true
+where ``on_nonfinite=skip`` dropped it (its batches are consumed all the same, so the trainer's
+position in the data counts rows); the trainer around them is the same for all.
 """
 
 from __future__ import annotations
@@ -19,10 +20,15 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from reptile_opt import FineGrainedTasks, GradientAccumulation, ReptileOptimizer
-from reptile_opt.fomaml import FirstOrderMAML
+from reptile_opt import (
+    FineGrainedTasks,
+    FirstOrderMAML,
+    GradientAccumulation,
+    NonFiniteError,
+    ReptileOptimizer,
+    StepOutcome,
+)
 from reptile_opt.func import split_support_query
-from reptile_opt.functional import all_finite
 
 from ..data.transforms import TaskAugmentation
 from ..recipes.stage import Stage
@@ -51,6 +57,7 @@ class StageRunner(ABC):
                  world_size: int = 1, local_mode: bool = False, on_nonfinite: str = "raise") -> None:
         self.stage, self.loss, self.seed, self.on_nonfinite = stage, loss, seed, on_nonfinite
         self.rank, self.world_size, self.local_mode = rank, world_size, local_mode
+        self.model = model  # its buffers: what a skipped update puts back, with the weights
         self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         self.augment_rng: torch.Generator | None = None
         self.optimizer = self._optimizer([p for p in model.parameters() if p.requires_grad], updates)
@@ -121,37 +128,30 @@ class SupervisedStage(StageRunner):
         if settings.schedule == "cosine":  # on the inner optimizer: one step per update, not per batch
             self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(updates, 1),
                                                                         eta_min=settings.min_lr)
-        if settings.accumulation_steps > 1:
-            return GradientAccumulation(optimizer, settings.accumulation_steps)
-        return optimizer
+        # Always the wrapper, one micro-batch a window by default: its non-finite policy (a skipped
+        # window discards its gradients and puts the buffers back) is the one every stage keeps.
+        return GradientAccumulation(optimizer, settings.accumulation_steps, on_nonfinite=self.on_nonfinite,
+                                    module=self.model)
 
     def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
         losses: list[float] = []
-        params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        optimizer = self.optimizer
+        assert isinstance(optimizer, GradientAccumulation)
         for batch in batches:
-            self.optimizer.zero_grad()
-            loss = self.loss(model, batch)
-            loss.backward()
-            if self._finite(loss, params):
-                self.optimizer.step()
+            optimizer.zero_grad()
+            with optimizer.accumulate(model):  # under DDP: one all-reduce per update
+                loss = self.loss(model, batch)
+                loss.backward()
+            try:
+                optimizer.step()
+            except NonFiniteError as error:
+                raise DivergedError(f"Stage {self.stage.name}: {str(error).split(': ', 1)[1]}. Lower the learning "
+                                    "rate, or set on_nonfinite=skip to skip such updates") from None
             losses.append(loss.item())
             if len(losses) == self.batches_per_update:
-                yield {"loss": sum(losses) / len(losses), "lr": self.optimizer.param_groups[0]["lr"]}
+                yield {"loss": sum(losses) / len(losses), "lr": optimizer.param_groups[0]["lr"],
+                       "skipped": optimizer.last_outcome is StepOutcome.SKIPPED}
                 losses = []
-
-
-    def _finite(self, loss: Tensor, params: list[Tensor]) -> bool:
-        """Whether the loss and gradients are finite (then the step is taken); else raise or skip,
-        as the meta stage does: a diverged run must not go on to report scores."""
-        # One fused norm over the gradients, not an isfinite pass per tensor (≈ 15 % of a ResNet-18 step).
-        finite = bool(torch.isfinite(loss)) and all_finite([p.grad for p in params if p.grad is not None])
-        if finite:
-            return True
-        if self.on_nonfinite == "raise":
-            raise DivergedError(f"Stage {self.stage.name}: a non-finite loss ({loss.item()}) or gradient; the weights "
-                                "are left as they were before this step. Lower the learning rate, or set "
-                                "on_nonfinite=skip to skip such steps")
-        return False
 
 
 class ReptileStage(StageRunner):
@@ -173,7 +173,11 @@ class ReptileStage(StageRunner):
             self.augment_rng = torch.Generator().manual_seed(seed_of(self.seed, "augment", self.rank))
             self.augment = TaskAugmentation(generator=self.augment_rng)
         self._explore_distance = math.nan
+        self._iteration_buffers: list[Tensor] = []
         self.optimizer.register_meta_step_pre_hook(self._measure_exploration)
+        if settings.discard_bn_stats:
+            # A post hook runs before the optimizer saves the buffers for the next iteration.
+            self.optimizer.register_meta_step_post_hook(self._discard_bn_stats)
 
     @property
     def synced(self) -> bool:
@@ -184,7 +188,7 @@ class ReptileStage(StageRunner):
         inner = torch.optim.SGD(params, lr=settings.inner_lr)  # eq. 1: plain SGD inner steps
         local = {"process_group": torch.distributed.group.WORLD} if self.local_mode else {}
         return ReptileOptimizer(inner, settings.inner_steps, meta_lr=settings.meta_lr, on_nonfinite=self.on_nonfinite,
-                                **local)
+                                module=self.model, **local)
 
     @torch.no_grad()
     def _measure_exploration(self, optimizer: ReptileOptimizer) -> None:
@@ -193,27 +197,30 @@ class ReptileStage(StageRunner):
                       for p, s in zip(explored, optimizer.meta_parameters(), strict=True))
         self._explore_distance = math.sqrt(squares)
 
+    @torch.no_grad()
+    def _discard_bn_stats(self, optimizer: ReptileOptimizer) -> None:
+        """The authors discard the inner trajectory's BN statistics: back to the iteration's start."""
+        for b, saved in zip(self.model.buffers(), self._iteration_buffers, strict=True):
+            b.copy_(saved)
+
     def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
         settings = self.stage.settings
-        buffers = None
         losses: list[float] = []
+        optimizer = self.optimizer
+        assert isinstance(optimizer, ReptileOptimizer)
         for batch in FineGrainedTasks(batches, settings.inner_steps, settings.mode, self.augment):
             if settings.discard_bn_stats and not losses:
-                buffers = [b.detach().clone() for b in model.buffers()]
-            done = self.optimizer.meta_step_count
-            self.optimizer.zero_grad()
+                self._iteration_buffers = [b.detach().clone() for b in self.model.buffers()]
+            optimizer.zero_grad()
             loss = self.loss(model, batch)
             loss.backward()
-            self.optimizer.step()
+            optimizer.step()
             losses.append(loss.item())
-            if self.optimizer.meta_step_count > done:
-                if buffers is not None:  # the authors discard the inner trajectory's BN statistics
-                    with torch.no_grad():
-                        for b, saved in zip(model.buffers(), buffers, strict=True):
-                            b.copy_(saved)
+            if optimizer.last_outcome is not StepOutcome.ACCUMULATING:  # the meta step, taken or skipped
                 yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
                        "loss_drop": 1 - losses[-1] / losses[0] if losses[0] else None,
-                       "explore_distance": self._explore_distance}
+                       "explore_distance": self._explore_distance,
+                       "skipped": optimizer.last_outcome is StepOutcome.SKIPPED}
                 losses = []
 
 
@@ -228,7 +235,8 @@ class FirstOrderMAMLStage(StageRunner):
         settings = self.stage.settings
         meta_lr = settings.meta_lr * settings.inner_lr * settings.inner_steps
         return FirstOrderMAML(torch.optim.SGD(params, lr=settings.inner_lr), settings.inner_steps,
-                              meta_optimizer=functools.partial(torch.optim.SGD, lr=meta_lr))
+                              meta_optimizer=functools.partial(torch.optim.SGD, lr=meta_lr),
+                              on_nonfinite=self.on_nonfinite, module=self.model)
 
     def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
         for batch in batches:
@@ -245,12 +253,10 @@ class FirstOrderMAMLStage(StageRunner):
             self.optimizer.zero_grad()
             query_loss = self.loss(model, query)
             query_loss.backward()  # ∇L_query(θ'): the first-order meta-gradient
-            if self.on_nonfinite == "raise" and not math.isfinite(sum(losses) + query_loss.item()):
-                raise DivergedError(f"Stage {self.stage.name}: a non-finite support or query loss; lower "
-                                    "meta.inner_lr or meta.meta_lr")
-            self.optimizer.step()  # the (L + 1)-th step: θ ← θ⁰, then the meta step
+            self.optimizer.step()  # the (L + 1)-th step: θ ← θ⁰, then the meta step (or its skip)
             yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
-                   "query_loss": query_loss.item()}
+                   "query_loss": query_loss.item(),
+                   "skipped": self.optimizer.last_outcome is StepOutcome.SKIPPED}
 
 
 STAGE_RUNNERS: dict[str, type[StageRunner]] = {cls.kind: cls for cls in (SupervisedStage, ReptileStage,

@@ -253,6 +253,7 @@ class Trainer:
             epoch_losses: list[float] = []
             loader = self.loader(dataset, index, epoch, start * stage.batches_per_update,
                                  updates_per_epoch * stage.batches_per_update)
+            # A row per update attempt, skipped ones included: the position counts batches consumed.
             for update, row in enumerate(runner.updates(net, loader), start + 1):
                 runner.end_update()
                 position = _position(index, epoch, update, position["step"] + stage.steps_per_update)
@@ -269,8 +270,9 @@ class Trainer:
                 elapsed = time.monotonic() - began
                 eta = elapsed / (epoch + 1 - first_epoch) * (stage.epochs - epoch - 1)
                 loss = sum(epoch_losses) / len(epoch_losses) if epoch_losses else float("nan")
-                logger.info("%s: %s epoch %d/%d, loss %.4f, %.0f s elapsed, ETA %.0f s", self.config.recipe,
-                            stage.name, epoch + 1, stage.epochs, loss, elapsed, eta)
+                logger.info("%s: %s epoch %d/%d, loss %.4f, %d update(s) skipped, %.0f s elapsed, ETA %.0f s",
+                            self.config.recipe, stage.name, epoch + 1, stage.epochs, loss, _skipped(runner), elapsed,
+                            eta)
             if stage.evaluated and self.config.eval_every and (epoch + 1) % self.config.eval_every == 0:
                 self.logger.log({"stage": "eval", "epoch": epoch, "step": position["step"],
                                  **{f"{k}/{name}": v for name, m in self.evaluate(model, self.config,
@@ -278,6 +280,10 @@ class Trainer:
                                     for k, v in m.items()}})
                 model.train()
         bar.close()
+        if _skipped(runner) and self.rank == 0:
+            logger.warning("%s: stage %s skipped %d of its %d updates (non-finite values; on_nonfinite=skip); "
+                           "metrics.jsonl marks them \"skipped\": true", self.config.recipe, stage.name,
+                           _skipped(runner), updates_per_epoch * stage.epochs)
         self._save_checkpoint(model, _position(index + 1))
 
     def _wrap(self, model: nn.Module, runner: StageRunner) -> nn.Module:
@@ -286,3 +292,8 @@ class Trainer:
             return model
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         return DistributedDataParallel(model, device_ids=device_ids)
+
+
+def _skipped(runner: StageRunner) -> int:
+    """The stage's updates skipped so far (resumed runs included: the count is in the checkpoint)."""
+    return getattr(runner.optimizer, "skipped_steps", 0)

@@ -28,6 +28,7 @@ from .._checks import (
     check_meta_optimizer_factory,
     check_rate,
 )
+from .._wrapper import STATE_VERSION, check_header, check_saved_count, check_saved_optimizer
 from ..errors import NonFiniteError
 from ..functional import all_finite
 from ..meta import LerpSGD, apply_meta_step
@@ -177,8 +178,8 @@ class BatchedReptile:
         self.randomness = randomness
         trained = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
         self._names = [n for n, _ in trained]
-        self._params = [p for _, p in trained]  # θ_meta, in the meta optimizer's order
-        groups = [{"params": self._params}]
+        self._params: list[Tensor] = [p for _, p in trained]  # θ_meta, in the meta optimizer's order
+        groups: list[dict[str, Any]] = [{"params": self._params}]
         self.meta_optimizer = (LerpSGD(groups, lr=meta_lr) if meta_optimizer is None
                                else check_built_meta_optimizer(meta_optimizer(groups), groups))
         self.meta_step_count = 0
@@ -244,11 +245,29 @@ class BatchedReptile:
         return mean_loss
 
     def state_dict(self) -> dict[str, Any]:
-        return {"meta_optimizer": self.meta_optimizer.state_dict(), "meta_step_count": self.meta_step_count}
+        """The meta optimizer's state and the counter, in the wrappers' versioned format."""
+        return {"kind": "BatchedReptile", "version": STATE_VERSION,
+                "meta_optimizer": self.meta_optimizer.state_dict(),
+                "meta_optimizer_type": type(self.meta_optimizer).__qualname__,
+                "param_shapes": [list(p.shape) for p in self._params],
+                "inner_steps": self.inner_steps, "meta_step_count": self.meta_step_count}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        missing = [k for k in ("meta_optimizer", "meta_step_count") if k not in state_dict]
-        if missing:
-            raise ValueError(f"Invalid BatchedReptile state_dict: missing keys {missing}")
+        """Load a ``state_dict()``: all of it is checked (kind, version, layout, inner_steps) first."""
+        owner = "BatchedReptile"
+        check_header(state_dict, owner, ("meta_optimizer", "meta_optimizer_type", "param_shapes", "inner_steps",
+                                         "meta_step_count"))
+        shapes = [list(p.shape) for p in self._params]
+        if state_dict["param_shapes"] != shapes:
+            raise ValueError(f"Invalid {owner} state_dict: param_shapes {state_dict['param_shapes']} do not match "
+                             f"the model's {shapes}")
+        if check_saved_count(state_dict, "inner_steps", owner, minimum=1) != self.inner_steps:
+            raise ValueError(f"Invalid {owner} state_dict: inner_steps {state_dict['inner_steps']}, but this "
+                             f"one's is {self.inner_steps}")
+        if state_dict["meta_optimizer_type"] != type(self.meta_optimizer).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {state_dict['meta_optimizer_type']} "
+                             f"state, but the meta optimizer here is {type(self.meta_optimizer).__qualname__}")
+        check_saved_optimizer(state_dict["meta_optimizer"], self.meta_optimizer, "meta_optimizer", owner)
+        count = check_saved_count(state_dict, "meta_step_count", owner)
         self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
-        self.meta_step_count = int(state_dict["meta_step_count"])
+        self.meta_step_count = count
