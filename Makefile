@@ -16,8 +16,10 @@ $(DOCS_STAMP): $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt -e '.[docs]'
 	touch $(DOCS_STAMP)
 
+# mypy reads [tool.mypy] in pyproject.toml: --strict on reptile_opt (the library's types are its contract).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy --strict reptile_opt
 
 test: lint
 	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q
@@ -46,4 +48,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_recipes.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache .hypothesis

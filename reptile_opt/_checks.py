@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -46,7 +48,7 @@ def check_bool(name: str, value: object) -> bool:
     return value
 
 
-def check_choice(name: str, value: object, choices: tuple) -> None:
+def check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
     """One of ``choices``: ValueError naming them otherwise."""
     if not isinstance(value, str) or value not in choices:
         raise ValueError(f"Invalid {name}: {value!r} (expected one of {choices})")
@@ -65,7 +67,7 @@ def check_meta_optimizer_factory(factory: object) -> None:
         raise TypeError(f"Invalid meta_optimizer: {factory!r} is not callable")
 
 
-def check_built_meta_optimizer(meta: object, groups: list[dict]) -> Optimizer:
+def check_built_meta_optimizer(meta: object, groups: Sequence[Mapping[str, Any]]) -> Optimizer:
     """What the factory returned: an Optimizer over exactly the param groups it was given."""
     if not isinstance(meta, Optimizer):
         raise TypeError(

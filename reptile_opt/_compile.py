@@ -12,13 +12,13 @@ too, so building the optimizer costs nothing a training loop would not pay anywa
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import torch
 
 __all__ = ["eager", "install_compile_support"]
 
-F = TypeVar("F", bound=Callable)
+F = TypeVar("F", bound=Callable[..., Any])
 _MARK = "_reptile_opt_eager"
 _INSTALLED = "_reptile_opt_compile_support"
 
@@ -38,5 +38,5 @@ def install_compile_support(cls: type) -> None:
         if not marked:  # torch.optim.Optimizer, object, a user's subclass: left as they are
             continue
         for name, attr in marked.items():
-            setattr(klass, name, torch.compiler.disable(attr))
+            setattr(klass, name, torch.compiler.disable(attr))  # type: ignore[no-untyped-call]  # torch: unannotated
         setattr(klass, _INSTALLED, True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, overload
 
 import torch
 from torch import Tensor, nn
@@ -103,7 +103,13 @@ class GradientAccumulation(WrappedOptimizer):
         else:
             yield
 
-    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+    @overload
+    def step(self, closure: None = None) -> None: ...
+
+    @overload
+    def step(self, closure: Callable[[], float]) -> float: ...
+
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:
         """Accumulate one micro-batch; on every ``accumulation_steps``-th call, step ``inner``.
 
         A closure (torch.optim's contract: it clears the gradients through this optimizer's

@@ -36,7 +36,7 @@ def check_process_group(process_group: object) -> None:
 
 @torch.no_grad()
 def all_reduce_mean(
-    tensors: Sequence[Tensor], process_group: dist.ProcessGroup, *, flag: Tensor | None = None
+    tensors: Sequence[Tensor], process_group: dist.ProcessGroup | None, *, flag: Tensor | None = None
 ) -> tuple[list[Tensor], Tensor | None]:
     """The mean of ``tensors`` over the group, as views into one flat buffer per (device, dtype).
 
@@ -45,25 +45,28 @@ def all_reduce_mean(
     ``dist.all_reduce`` and divided by the group size; a model of one dtype on one device is
     one all-reduce. ``flag``, a one-element tensor, rides in the first bucket (no collective of
     its own) and comes back as its mean over the ranks, so it is > 0 when any rank's was.
+    ``process_group=None`` is torch.distributed's default group, as in ``dist.all_reduce``.
     Every rank must call this with tensors of the same shapes, dtypes and order.
     """
     buckets: dict[tuple[torch.device, torch.dtype], list[int]] = {}
     for i, t in enumerate(tensors):
         buckets.setdefault((t.device, t.dtype), []).append(i)
     world = dist.get_world_size(process_group)
-    means: list[Tensor | None] = [None] * len(tensors)
-    flag_mean = None
+    means: dict[int, Tensor] = {}
+    flag_mean: Tensor | None = None
     for (device, dtype), index in buckets.items():
         members = [tensors[i] for i in index]
-        with_flag = flag is not None and flag_mean is None
-        if with_flag:
-            members.append(flag.detach().reshape(1).to(device=device, dtype=dtype))
-        flat = _flatten_dense_tensors(members)
+        rider: Tensor | None = None  # the flag, in the first bucket only
+        if flag is not None and flag_mean is None:
+            rider = flag.detach().reshape(1).to(device=device, dtype=dtype)
+            members.append(rider)
+        # torch: _flatten_dense_tensors and _unflatten_dense_tensors are unannotated
+        flat = _flatten_dense_tensors(members)  # type: ignore[no-untyped-call]
         flat.div_(world)
         dist.all_reduce(flat, op=dist.ReduceOp.SUM, group=process_group)
-        views = _unflatten_dense_tensors(flat, members)
-        if with_flag:
+        views = _unflatten_dense_tensors(flat, members)  # type: ignore[no-untyped-call]
+        if rider is not None:
             flag_mean = views[-1]
         for i, view in zip(index, views[:len(index)], strict=True):  # the flag rides last
             means[i] = view
-    return means, flag_mean  # type: ignore[return-value]
+    return [means[i] for i in range(len(tensors))], flag_mean

@@ -14,7 +14,7 @@ backward, L + 1 times per meta-iteration (L support batches, then the query batc
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, overload
 
 import torch
 from torch import Tensor, nn
@@ -130,7 +130,13 @@ class FirstOrderMAML(WrappedOptimizer):
         """Whether the next ``step()`` is the meta step (L inner steps are done)."""
         return self._steps_in_iteration == self.inner_steps
 
-    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+    @overload
+    def step(self, closure: None = None) -> None: ...
+
+    @overload
+    def step(self, closure: Callable[[], float]) -> float: ...
+
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:
         """An inner step on the current (support) gradient, or, after L of them, the meta step."""
         if self.in_query_step:
             loss = None

@@ -14,7 +14,7 @@ schedulers' bookkeeping all see it.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from typing import Any, overload
 
 import torch
 from torch import Tensor
@@ -76,8 +76,14 @@ class LerpSGD(Optimizer):
         finally:
             self._targets = None
 
+    @overload
+    def step(self, closure: None = None) -> None: ...
+
+    @overload
+    def step(self, closure: Callable[[], float]) -> float: ...
+
     @torch.no_grad()
-    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:
         """The lerp toward the targets ``step_toward`` gives; called on its own it has none and raises.
 
         A closure is evaluated first (torch.optim's contract) and its loss returned.
@@ -139,7 +145,7 @@ def apply_meta_step(
             m.grad = None
 
 
-def _aligned(params: list[Tensor], meta: list[Tensor], target: list[Tensor]) -> list[Tensor | None]:
+def _aligned(params: list[Tensor], meta: list[Tensor], target: list[Tensor]) -> Sequence[Tensor | None]:
     """``target`` in the order of the group's ``params``, None where ``meta`` leaves one out."""
     if len(meta) == len(params):  # the common case: every parameter steps
         return target

@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, overload
 
 import torch
 from torch import Tensor, nn
@@ -166,7 +166,7 @@ class ReptileOptimizer(WrappedOptimizer):
             # foreach=None is decided once, on the meta weights as built, so the lerp does not
             # scan the tensors at every meta step (model.to() moves them all alike).
             lerp_foreach = default_foreach([m for g in meta_groups for m in g]) if foreach is None else foreach
-            meta = LerpSGD(meta_param_groups, lr=meta_lr, foreach=lerp_foreach)
+            meta: Optimizer = LerpSGD(meta_param_groups, lr=meta_lr, foreach=lerp_foreach)
         else:
             meta = check_built_meta_optimizer(meta_optimizer(meta_param_groups), meta_param_groups)
 
@@ -248,7 +248,13 @@ class ReptileOptimizer(WrappedOptimizer):
             with torch.no_grad():
                 copy_(explored, saved, foreach)
 
-    def step(self, closure: Callable[[], Tensor] | None = None) -> Tensor | None:
+    @overload
+    def step(self, closure: None = None) -> None: ...
+
+    @overload
+    def step(self, closure: Callable[[], float]) -> float: ...
+
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:
         """One inner step; after every ``inner_steps``-th one, the meta step too.
 
         With a closure, the losses it returns are checked (without a host sync) at the meta step.
@@ -276,9 +282,9 @@ class ReptileOptimizer(WrappedOptimizer):
         explored = [p for group in explored_groups for p in group]
         meta_flat = [m for group in meta_groups for m in group]
         foreach = self._foreach_for(uniform)
-        targets, target_groups, losses_bad = explored, explored_groups, None
+        targets, target_groups, losses_flag = explored, explored_groups, None
         if self.process_group is not None and explored:
-            targets, losses_bad = self._average_over_group(explored)
+            targets, losses_flag = self._average_over_group(explored)
             target_groups = regroup(targets, explored_groups)
         if self.master_weights and explored and not (uniform and explored[0].dtype == meta_flat[0].dtype):
             # θᴸ in the meta weights' fp32, so the pseudo-gradient and the lerp are fp32 too
@@ -288,10 +294,10 @@ class ReptileOptimizer(WrappedOptimizer):
             # The targets are the explored weights, overwritten below, or fresh buffers: the
             # in-place AMP check may run on them.
             found = found_non_finite_(targets, uniform=uniform) if targets else None
-            if losses_bad is None:
+            if losses_flag is None:
                 losses_bad = self._losses_finite is not None and not bool(self._losses_finite)
             else:
-                losses_bad = bool(losses_bad)
+                losses_bad = bool(losses_flag)
             if losses_bad:
                 self._non_finite(explored, meta_flat, foreach, "a non-finite loss")
                 return

@@ -13,8 +13,8 @@ L inner steps of one meta-iteration:
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Iterable, Iterator
-from typing import Generic, TypeVar
+from collections.abc import Callable, Iterable, Iterator, Sized
+from typing import Generic, TypeVar, cast
 
 from ._checks import check_bool, check_choice, check_count
 from .reptile import ReptileOptimizer
@@ -64,6 +64,7 @@ class FineGrainedTasks(Generic[Batch]):
     ) -> None:
         if optimizer is not None and not isinstance(optimizer, ReptileOptimizer):
             raise TypeError(f"Invalid optimizer: expected a ReptileOptimizer, got {type(optimizer).__name__}")
+        steps: int | None
         if isinstance(inner_steps, ReptileOptimizer):
             if optimizer is not None and optimizer is not inner_steps:
                 raise ValueError("Invalid optimizer: inner_steps is another ReptileOptimizer")
@@ -90,7 +91,8 @@ class FineGrainedTasks(Generic[Batch]):
 
     def _checked_inner_steps(self) -> int:
         if self.optimizer is None:
-            return self._inner_steps  # type: ignore[return-value]
+            assert self._inner_steps is not None  # __init__ sets an int, an optimizer, or both
+            return self._inner_steps
         if self._inner_steps is not None and self._inner_steps != self.optimizer.inner_steps:
             raise ValueError(
                 f"Invalid inner_steps: {self._inner_steps}, but the ReptileOptimizer takes its meta "
@@ -125,7 +127,7 @@ class FineGrainedTasks(Generic[Batch]):
             yield from map(self._serve, self.iterable)
             return
         try:
-            whole = self._whole_batches(len(self.iterable))  # type: ignore[arg-type]
+            whole = self._whole_batches(self._source_len())
         except TypeError:  # no len(): an incomplete last group shows only at its end
             yield from self._buffered_groups()
             return
@@ -147,8 +149,12 @@ class FineGrainedTasks(Generic[Batch]):
     def _serve(self, batch: Batch) -> Batch:
         return batch if self.augment is None else self.augment(batch)
 
+    def _source_len(self) -> int:
+        """``len(self.iterable)``: a TypeError where the source has none (a generator, say)."""
+        return len(cast(Sized, self.iterable))
+
     def __len__(self) -> int:
-        n = len(self.iterable)  # type: ignore[arg-type]  # TypeError if the source has no len
+        n = self._source_len()
         if self.mode == "same":
             return n * self.inner_steps
         return self._whole_batches(n) if self.drop_last else n
@@ -160,13 +166,17 @@ class FineGrainedTasks(Generic[Batch]):
 
     def set_epoch(self, epoch: int) -> None:
         """Forward ``set_epoch`` to a DistributedSampler (or any source that has it)."""
-        for holder in (self.iterable, getattr(self.iterable, "sampler", None),
-                       getattr(self.iterable, "batch_sampler", None)):
+        holders: tuple[object, ...] = (self.iterable, getattr(self.iterable, "sampler", None),
+                                       getattr(self.iterable, "batch_sampler", None))
+        for holder in holders:
             if hasattr(holder, "set_epoch"):
-                holder.set_epoch(epoch)  # type: ignore[union-attr]
+                holder.set_epoch(epoch)
                 return
 
     def __repr__(self) -> str:
-        return f"FineGrainedTasks(inner_steps={self._inner_steps or self.optimizer.inner_steps}, mode={self.mode!r})"
+        steps = self._inner_steps
+        if steps is None and self.optimizer is not None:
+            steps = self.optimizer.inner_steps
+        return f"FineGrainedTasks(inner_steps={steps}, mode={self.mode!r})"
 
 

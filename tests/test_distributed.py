@@ -8,6 +8,7 @@ Local mode (``process_group=dist.group.WORLD``, a plain model): each rank explor
 tasks, and the meta step is taken on the mean of the ranks' θᴸ.
 """
 
+import contextlib
 import gc
 
 import pytest
@@ -246,3 +247,47 @@ def test_process_group_is_checked_before_anything_changes():
     net = model()
     with pytest.raises(TypeError, match="Invalid process_group: 'world'"):
         ReptileOptimizer(torch.optim.SGD(net.parameters(), lr=0.1), 2, process_group="world")
+
+
+# --- GradientAccumulation under DDP: one all-reduce per window ---------------------------------
+
+ACCUMULATION, MICRO_STEPS = 3, 6
+
+
+def accumulation_worker(rank, out_dir):
+    from torch.distributed.algorithms.ddp_comm_hooks.default_hooks import allreduce_hook
+
+    g = torch.Generator().manual_seed(100 + rank)  # each rank its own micro-batches
+    batches = [(torch.randn(BATCH, 3, generator=g), torch.randn(BATCH, 1, generator=g)) for _ in range(MICRO_STEPS)]
+    out = {}
+    for variant in ("every_micro_step", "accumulate"):
+        net = torch.nn.parallel.DistributedDataParallel(model())
+        calls = []
+
+        def counting_hook(state, bucket, calls=calls):
+            calls.append(bucket.buffer().numel())
+            return allreduce_hook(state, bucket)
+
+        net.register_comm_hook(None, counting_hook)
+        opt = reptile_opt.GradientAccumulation(torch.optim.SGD(net.parameters(), lr=0.1, momentum=0.9), ACCUMULATION)
+        for x, y in batches:
+            opt.zero_grad()
+            context = opt.accumulate(net) if variant == "accumulate" else contextlib.nullcontext()
+            with context:
+                torch.nn.functional.mse_loss(net(x), y).backward()
+            opt.step()
+        out[variant] = ([p.detach().clone() for p in net.module.parameters()], len(calls), sum(calls))
+    torch.save(out, f"{out_dir}/accumulation{rank}.pt")
+
+
+def test_accumulation_under_ddp_syncs_once_per_window_to_the_same_trajectory(tmp_path):
+    spawn(accumulation_worker, tmp_path)
+    ranks = [torch.load(tmp_path / f"accumulation{r}.pt") for r in range(WORLD)]
+    for out in ranks:
+        every, once = out["every_micro_step"], out["accumulate"]
+        assert every[1] == MICRO_STEPS and once[1] == MICRO_STEPS // ACCUMULATION  # all-reduces (one bucket each)
+        assert once[2] == every[2] // ACCUMULATION  # elements sent: a third
+        for a, b in zip(every[0], once[0], strict=True):  # the sum of the means is the mean of the sums
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    for a, b in zip(ranks[0]["accumulate"][0], ranks[1]["accumulate"][0], strict=True):
+        assert torch.equal(a, b)  # the ranks stay identical

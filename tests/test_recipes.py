@@ -406,3 +406,82 @@ def test_unavailable_device_is_refused(tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="CUDA is not available"):
             run("supervised", tmp_path, device="cuda")
+
+
+class PoisonedTrainData(torch.utils.data.Dataset):
+    """Training image ``index``'s pixels are NaN: whichever update draws it is skipped."""
+
+    def __init__(self, dataset, index=5):
+        self.dataset, self.index = dataset, index
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        item = self.dataset[index]
+        return {**item, "image": torch.full_like(item["image"], float("nan"))} if index == self.index else item
+
+
+def poison_training_data(monkeypatch):
+    import depth_recipes.training.trainer as trainer
+
+    create = trainer.create_train_dataset
+    monkeypatch.setattr(trainer, "create_train_dataset", lambda config: PoisonedTrainData(create(config)))
+
+
+POISON_SCRIPT = """
+import os, signal, sys
+sys.path.insert(0, {root!r})
+import depth_recipes.training.trainer as trainer
+from depth_recipes.recipes import create_recipe
+from depth_recipes.training import RunFolder
+from tests.test_recipes import PoisonedTrainData
+
+create = trainer.create_train_dataset
+trainer.create_train_dataset = lambda config: PoisonedTrainData(create(config))
+save = RunFolder.save_checkpoint
+
+
+def save_then_die(self, state):  # SIGKILL right after the checkpoint that follows the first skipped update
+    save(self, state)
+    rows = self.read_metrics()
+    if rows and rows[-1].get("skipped"):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+RunFolder.save_checkpoint = save_then_die
+create_recipe({name!r}, overrides={overrides!r}).run(sys.argv[1], progress=False)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["meta_only", "grad_accum", "maml"])  # Reptile, GradientAccumulation, FOMAML
+def test_a_kill_right_after_a_skipped_update_resumes_bit_identical(tmp_path, monkeypatch, name):
+    """A NaN training image under on_nonfinite=skip: its update is skipped (weights, inner state and
+    BatchNorm statistics put back), logged as a row with "skipped": true, and the checkpoint right
+    after it resumes to the uninterrupted run, bit for bit, with finite weights that evaluate.
+    Before the wrapper contract the skipped row merged into the next, and a skip left NaN in the
+    running statistics (or, under accumulation, in every later gradient)."""
+    overrides = {**TINY, "on_nonfinite": "skip", "checkpoint_every": 1, "data.train_limit": 16, "data.test_limit": 1}
+    script = tmp_path / "poisoned.py"
+    script.write_text(POISON_SCRIPT.format(name=name, overrides=overrides, root=str(Path(__file__).parents[1])))
+    killed = tmp_path / "killed"
+    done = subprocess.run([sys.executable, str(script), str(killed)], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
+    assert RunFolder(killed).read_metrics()[-1]["skipped"] and not RunFolder(killed).finished
+    poison_training_data(monkeypatch)
+    reference = tmp_path / "reference"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the killed process: the same kernels, the same rounding
+    try:
+        for out in (killed, reference):  # the resume, then the uninterrupted run
+            create_recipe(name, overrides=overrides).run(out, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+
+    rows = RunFolder(reference).read_metrics()
+    assert any(r.get("skipped") for r in rows) and not all(r.get("skipped", True) for r in rows)
+    assert same_weights(reference, killed)
+    assert RunFolder(killed).read_metrics() == rows
+    assert RunFolder(killed).read_results() == RunFolder(reference).read_results()

@@ -90,7 +90,7 @@ class StageRunner(ABC):
         return self.world_size > 1
 
     def state_dict(self) -> dict[str, Any]:
-        """The checkpoint's stage entries (their keys predate this class: old checkpoints load)."""
+        """The checkpoint's stage entries: the optimizer's versioned state, the schedule's, the augmentation RNG's."""
         return {"optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
                 "augment_rng": self.augment_rng.get_state() if self.augment_rng is not None else None}

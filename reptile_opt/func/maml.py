@@ -13,6 +13,7 @@ a time; the gradients left on the parameters are those of the whole step.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -60,7 +61,7 @@ class MAML:
         inner_lr: float = 0.01,
         first_order: bool = False,
         *,
-        chunk_size: int | str | None = "auto",
+        chunk_size: int | Literal["auto"] | None = "auto",
         randomness: str = "error",
     ) -> None:
         check_model_and_loss(model, loss_fn, "MAML")
@@ -77,7 +78,7 @@ class MAML:
         self.inner_steps = inner_steps
         self.inner_lr = inner_lr
         self.first_order = first_order
-        self.chunk_size = chunk_size
+        self.chunk_size: int | Literal["auto"] | None = chunk_size
         self.randomness = randomness
         # functional_call's weight tying walks the whole module tree per call (~0.4 ms on a
         # 121-tensor MLP); it is only needed where a tensor is registered under two names.
@@ -172,7 +173,7 @@ class MAML:
         tasks = support[0].shape[0]
         chunk = self.tasks_per_chunk(tasks)
         per_task = vmap(self._task_loss, in_dims=(None, 0, 0, 0, 0), randomness=self.randomness)
-        total = None
+        total: Tensor | None = None
         for start in range(0, tasks, chunk):
             s = slice(start, start + chunk)
             if chunk == 1:
@@ -183,6 +184,7 @@ class MAML:
             (loss / tasks).backward()
             total = loss.detach() if total is None else total + loss.detach()
             del loss  # its spent graph's nodes would otherwise live through the next chunk
+        assert total is not None  # check_support_query refuses K = 0: the loop ran
         return total / tasks
 
 

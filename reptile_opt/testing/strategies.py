@@ -14,8 +14,13 @@ examples fast and still shrinks to small shapes. A worked example is in docs/tes
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from hypothesis import strategies as st
+
+if TYPE_CHECKING:
+    from torch.optim.optimizer import ParamsT
 
 __all__ = [
     "shapes",
@@ -32,6 +37,7 @@ __all__ = [
 INNER_OPTIMIZERS = ("sgd", "momentum_sgd", "adam", "adamw")
 
 DtypeOrStrategy = torch.dtype | st.SearchStrategy[torch.dtype]
+ShapeOrStrategy = tuple[int, ...] | st.SearchStrategy[tuple[int, ...]]
 
 
 def shapes(*, max_dims: int = 3, max_side: int = 4) -> st.SearchStrategy[tuple[int, ...]]:
@@ -46,7 +52,7 @@ def float_dtypes(*, low_precision: bool = False) -> st.SearchStrategy[torch.dtyp
 
 
 def tensors(
-    shape: tuple[int, ...] | st.SearchStrategy[tuple[int, ...]] | None = None,
+    shape: ShapeOrStrategy | None = None,
     dtype: DtypeOrStrategy = torch.float32,
     *,
     scale: float = 1.0,
@@ -60,7 +66,7 @@ def tensors(
 
 
 @st.composite
-def _tensors(draw: st.DrawFn, shape, dtype, scale: float) -> torch.Tensor:
+def _tensors(draw: st.DrawFn, shape: ShapeOrStrategy | None, dtype: DtypeOrStrategy, scale: float) -> torch.Tensor:
     shape = draw(shapes()) if shape is None else shape
     shape = draw(shape) if isinstance(shape, st.SearchStrategy) else shape
     dtype = draw(dtype) if isinstance(dtype, st.SearchStrategy) else dtype
@@ -83,7 +89,7 @@ def param_lists(
 
 
 @st.composite
-def _param_lists(draw: st.DrawFn, min_size: int, max_size: int, dtype) -> list[torch.nn.Parameter]:
+def _param_lists(draw: st.DrawFn, min_size: int, max_size: int, dtype: DtypeOrStrategy) -> list[torch.nn.Parameter]:
     dtype = draw(dtype) if isinstance(dtype, st.SearchStrategy) else dtype
     n = draw(st.integers(min_size, max_size))
     return [torch.nn.Parameter(draw(tensors(dtype=dtype))) for _ in range(n)]
@@ -112,7 +118,7 @@ def inner_optimizer_names() -> st.SearchStrategy[str]:
     return st.sampled_from(INNER_OPTIMIZERS)
 
 
-def make_inner_optimizer(name: str, params, lr: float) -> torch.optim.Optimizer:
+def make_inner_optimizer(name: str, params: ParamsT, lr: float) -> torch.optim.Optimizer:
     """The torch.optim optimizer one of `inner_optimizer_names()` stands for, over ``params``.
 
     ``"momentum_sgd"`` is SGD with momentum 0.9; ``"adamw"`` has weight decay 0.01. An unknown
