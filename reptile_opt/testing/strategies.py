@@ -1,7 +1,8 @@
 """Hypothesis strategies for tensors, parameter lists and meta-learning hyperparameters.
 
 Public so that users can property-test their own loops, as xarray does with its
-``xarray.testing.strategies``; they need ``hypothesis`` (``pip install "reptile-opt[testing]"``).
+``xarray.testing.strategies``; they need ``hypothesis`` (the ``testing`` extra:
+``pip install ".[testing]"`` from a checkout).
 Tensors are drawn from a seed and a shape rather than element by element: that keeps
 examples fast and still shrinks to small shapes. A worked example is in docs/testing.md::
 
