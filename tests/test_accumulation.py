@@ -9,9 +9,14 @@ from reptile_opt import GradientAccumulation
 from reptile_opt.testing import strategies as rst
 
 
-def linear(seed):
-    torch.manual_seed(seed)
-    return torch.nn.Linear(3, 2).double()
+def linear(seed: int = 0) -> torch.nn.Linear:
+    """A 3 → 2 float64 linear layer, its weights drawn from ``seed``'s own generator (not torch's global RNG)."""
+    layer = torch.nn.Linear(3, 2).double()
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.5)
+    return layer
 
 
 @given(n=st.integers(1, 4), micro=st.integers(1, 3), name=rst.inner_optimizer_names(),

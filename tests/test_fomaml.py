@@ -14,8 +14,13 @@ from reptile_opt import FirstOrderMAML, ReptileOptimizer
 
 
 def _linear(seed: int = 0) -> torch.nn.Linear:
-    torch.manual_seed(seed)
-    return torch.nn.Linear(3, 1)
+    """A 3 → 1 linear layer, its weights drawn from ``seed``'s own generator (not torch's global RNG)."""
+    layer = torch.nn.Linear(3, 1)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+    return layer
 
 
 def _loss(model, x, y):

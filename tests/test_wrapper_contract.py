@@ -22,9 +22,14 @@ KINDS = ("reptile", "accumulation", "fomaml")
 
 
 def bn_model(seed: int = 0) -> torch.nn.Module:
-    """A 3 → 4 MLP with BatchNorm: buffers a NaN batch's forward pass poisons."""
-    torch.manual_seed(seed)
-    return torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Tanh(), torch.nn.Linear(4, 1))
+    """A 3 → 4 MLP with BatchNorm (buffers a NaN batch's forward pass poisons), its weights drawn from
+    ``seed``'s own generator, not torch's global RNG."""
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Tanh(), torch.nn.Linear(4, 1))
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+    return model
 
 
 def wrap(kind: str, model: torch.nn.Module, inner: str = "sgd", **kwargs) -> torch.optim.Optimizer:
