@@ -194,23 +194,74 @@ FAILING = {"recipe": "supervised", "seed": 7, "overrides": {"data.train_limit": 
 
 # A cell that trains nothing: it writes a finished run folder (the config the driver resolved, a
 # results.json, a stand-in weights file) in a fraction of a second, or fails as a seed-7 cell.
+# Under STUB_SYNC (see `stub_sync`) the cells synchronise through a state file, so a test proves
+# what ran at once instead of hoping two sleeps overlap:
+# * "pair": each cell counts the cells running with it (the peak is recorded) and waits until
+#   another cell has run alongside it, or every cell has started (the last one may run alone);
+# * "hold": each cell writes <folder name>.pid and waits for a "release" file that the test
+#   writes only once it is done (the driver must kill the cell before that).
+# A cell that waits past STUB_WAIT_S says so in its log and fails: a hang guard, not a timing.
 STUB = """
-import json, os, pathlib, sys, time
+import fcntl, json, os, pathlib, sys, time
 spec, config_yaml = json.loads(sys.argv[1]), sys.argv[2]
 folder = pathlib.Path(spec["folder"])
-start = time.time()
 print("stub cell", folder.name, "GPU", os.environ.get("CUDA_VISIBLE_DEVICES"), flush=True)
-time.sleep(float(os.environ.get("STUB_SECONDS", "0.4")))
-if spec["overrides"]["seed"] == 7:
-    print("ConfigError: Stage supervised: 2 training images make no full update", flush=True)
-    sys.exit(3)
-(folder / "config.yaml").write_text(config_yaml)
-metrics = {"mae": 0.5, "abs_rel": 0.1 + spec["overrides"]["seed"] / 100, "rmse": 0.7, "delta1": 0.8,
-           "delta2": 0.9, "delta3": 0.95, "protocol": "cross"}
-(folder / "results.json").write_text(json.dumps({t: metrics for t in spec["overrides"]["data.test"]}))
-(folder / "model.safetensors").write_bytes(b"stand-in")
-(folder / "times.json").write_text(json.dumps([start, time.time()]))
+sync = json.loads(os.environ.get("STUB_SYNC", "null"))
+
+
+def shared(update):  # read-modify-write the state file under an exclusive lock
+    with open(pathlib.Path(sync["dir"]) / "state.json", "r+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        state = json.loads(f.read())
+        result = update(state)
+        f.seek(0)
+        f.truncate()
+        f.write(json.dumps(state))
+        return result
+
+
+def arrive(state):
+    state["running"].append(folder.name)
+    state["started"] += 1
+    state["peak"] = max(state["peak"], len(state["running"]))
+    if len(state["running"]) > 1:  # every cell running now has run alongside another
+        state["paired"] = sorted(set(state["paired"]) | set(state["running"]))
+
+
+def wait(done, what):
+    deadline = time.monotonic() + sync["wait_s"]
+    while not done():
+        if time.monotonic() > deadline:
+            print(f"stub: {what} within {sync['wait_s']} s", flush=True)
+            sys.exit(4)
+        time.sleep(0.01)
+
+
+if sync and sync["mode"] == "pair":
+    shared(arrive)
+    wait(lambda: shared(lambda s: folder.name in s["paired"] or s["started"] == sync["cells"]),
+         "no other cell ran alongside")
+elif sync and sync["mode"] == "hold":
+    marker = pathlib.Path(sync["dir"]) / f"{folder.name}.pid"
+    marker.with_suffix(".tmp").write_text(str(os.getpid()))
+    marker.with_suffix(".tmp").replace(marker)  # whole, so the test never reads half a pid
+    wait((pathlib.Path(sync["dir"]) / "release").exists, "the driver did not kill the cell")
+    print("stub: released", flush=True)
+    sys.exit(5)
+try:
+    if spec["overrides"]["seed"] == 7:
+        print("ConfigError: Stage supervised: 2 training images make no full update", flush=True)
+        sys.exit(3)
+    (folder / "config.yaml").write_text(config_yaml)
+    metrics = {"mae": 0.5, "abs_rel": 0.1 + spec["overrides"]["seed"] / 100, "rmse": 0.7, "delta1": 0.8,
+               "delta2": 0.9, "delta3": 0.95, "protocol": "cross"}
+    (folder / "results.json").write_text(json.dumps({t: metrics for t in spec["overrides"]["data.test"]}))
+    (folder / "model.safetensors").write_bytes(b"stand-in")
+finally:
+    if sync:  # the cell is done: it leaves the running count
+        shared(lambda s: s["running"].remove(folder.name))
 """
+STUB_WAIT_S = 120  # generous: shared CPUs start Python slowly
 
 
 @pytest.fixture
@@ -226,15 +277,42 @@ def stub(tmp_path):
     return command
 
 
-def test_local_backend_runs_workers_cells_at_once_and_reports_each(stub, tmp_path):
+@pytest.fixture
+def stub_sync(tmp_path, monkeypatch):
+    """``stub_sync(mode, cells=0)``: the stub cells synchronise in ``mode`` ("pair" or "hold", see
+    STUB) over ``cells`` cells; the folder it returns holds state.json (and the hold mode's files)."""
+
+    def start(mode: str, cells: int = 0) -> Path:
+        folder = tmp_path / "stub_sync"
+        folder.mkdir()
+        (folder / "state.json").write_text(json.dumps({"running": [], "started": 0, "peak": 0, "paired": []}))
+        monkeypatch.setenv("STUB_SYNC", json.dumps({"dir": str(folder), "mode": mode, "cells": cells,
+                                                    "wait_s": STUB_WAIT_S}))
+        return folder
+
+    return start
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie, dead but not yet reaped, is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:  # gone meanwhile; or no /proc, where os.kill's answer stands
+        return not Path("/proc/self").exists()
+
+
+def test_local_backend_runs_workers_cells_at_once_and_reports_each(stub, stub_sync, tmp_path):
     grid = parse_grid(tiny_grid(seeds=[0, 1, 2], cells=[FAILING]))
+    sync = stub_sync("pair", cells=len(grid.cells))
     lines: list[str] = []
     result = run_grid(grid, tmp_path, workers=2, threads=1, log=lines.append, report_html=False, command=stub)
-    spans = [json.loads((tmp_path / "cells" / c.name / "times.json").read_text()) for c in grid.cells
-             if c.seed != 7]
-    events = sorted([(start, 1) for start, _ in spans] + [(end, -1) for _, end in spans])
-    running = [sum(step for _, step in events[: i + 1]) for i in range(len(events))]
-    assert max(running) == 2  # two at a time, never three
+    state = json.loads((sync / "state.json").read_text())
+    assert state["started"] == 7 and state["running"] == []
+    assert state["peak"] == 2  # two at a time, never three
     assert lines[0].endswith("7 cells, 0 finished, 7 to run on 2 local worker(s), 1 thread(s) each")
     assert sorted(line.split("]")[0] for line in lines[1:8]) == [f"[{i:>3}/7" for i in range(1, 8)]
     assert sorted(o.status for o in result.outcomes) == ["failed"] + ["finished"] * 6
@@ -270,35 +348,53 @@ def test_a_finished_cell_of_an_edited_grid_is_reported_not_reused(stub, tmp_path
     assert {r["recipe"] for r in read_csv(tmp_path / "results.csv")} == {"meta_init"}
 
 
-def test_each_worker_slot_sees_its_own_gpu(stub, tmp_path, monkeypatch):
+def test_each_worker_slot_sees_its_own_gpu(stub, stub_sync, tmp_path, monkeypatch):
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,5")
-    monkeypatch.setenv("STUB_SECONDS", "0.8")  # both slots busy at once
     grid = parse_grid(tiny_grid())
-    run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+    sync = stub_sync("pair", cells=len(grid.cells))
+    result = run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+    assert [o.status for o in result.outcomes] == ["finished"] * 4, [o.message for o in result.outcomes]
+    assert json.loads((sync / "state.json").read_text())["peak"] == 2  # both slots busy at once
     seen = {(tmp_path / "cells" / c.name / "log.txt").read_text().split("stub cell ")[1].split()[2]
             for c in grid.cells}
     assert seen == {"3", "5"}
 
 
-def test_an_interrupted_driver_takes_its_cells_down(stub, tmp_path, monkeypatch):
-    """Ctrl-C in the driver (SIGINT while it waits on two 60 s cells) kills both cell processes."""
-    monkeypatch.setenv("STUB_SECONDS", "60")
+def test_an_interrupted_driver_takes_its_cells_down(stub, stub_sync, tmp_path):
+    """Ctrl-C in the driver (SIGINT once both its cells have started and wait to be released, which
+    the test does only at the end) kills both cell processes."""
     grid = parse_grid(tiny_grid(seeds=[0]))
+    sync = stub_sync("hold")
+
+    def pids() -> list[int]:
+        return [int(p.read_text()) for p in sorted(sync.glob("*.pid"))]
+
+    def interrupt_once_both_hold() -> None:
+        deadline = time.monotonic() + STUB_WAIT_S  # a hang guard: the test fails below if they did not start
+        while len(pids()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGINT)
+
     # Python raises KeyboardInterrupt only under its own SIGINT handler, which it does not install when
     # started with SIGINT ignored (a background job of a shell without job control): install it here.
     inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
-    started = time.monotonic()
-    timer = threading.Timer(5.0, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
+    waiter = threading.Thread(target=interrupt_once_both_hold, daemon=True)
+    waiter.start()
     try:
         with pytest.raises(KeyboardInterrupt):
             run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
+        waiter.join()
+        held = pids()
+        alive = [pid for pid in held if _alive(pid)]
     finally:
-        timer.cancel()
+        (sync / "release").touch()  # whatever happened, no stub outlives the test
+        waiter.join()
         signal.signal(signal.SIGINT, inherited)
-    assert time.monotonic() - started < 30  # neither 60 s cell ran out
+    assert len(held) == 2, f"{len(held)} of the 2 cells started within {STUB_WAIT_S} s"  # both had started
+    assert alive == []  # killed by the driver, not left waiting for the release
     for cell in grid.cells:
-        assert "stub cell" in (tmp_path / "cells" / cell.name / "log.txt").read_text()  # both had started
+        log = (tmp_path / "cells" / cell.name / "log.txt").read_text()
+        assert "stub cell" in log and "stub: " not in log  # neither was released nor gave up waiting
         assert not (tmp_path / "cells" / cell.name / "results.json").exists()
 
 

@@ -251,20 +251,26 @@ def test_weights_of_another_encoder_get_a_hint(finished, capsys):
 
 
 def test_ablate_prints_its_tables(tmp_path, capsys, monkeypatch):
+    """The real run_grid writes tables.md and the command prints it; only the cell process is a
+    stand-in (it fails at once instead of training), so the exit status is its one failed cell."""
+    import functools
+    import sys
+
     import depth_recipes.cli
-    from depth_recipes.ablate import AblationResult
+    from depth_recipes.ablate import run_grid
 
-    def fake_run_grid(grid, out, **kwargs):
-        (Path(out) / "tables.md").parent.mkdir(parents=True, exist_ok=True)
-        (Path(out) / "tables.md").write_text("# the tables\n")
-        return AblationResult(Path(out), [])
+    def failing(spec):
+        return [sys.executable, "-c", "print('ConfigError: a stand-in cell'); raise SystemExit(1)"]
 
-    monkeypatch.setattr(depth_recipes.cli, "run_grid", fake_run_grid)
+    monkeypatch.setattr(depth_recipes.cli, "run_grid", functools.partial(run_grid, command=failing, report_html=False))
     grid = tmp_path / "grid.yaml"
     grid.write_text("methods: [supervised]\nencoders: [test_resnet]\ntrain: [synthetic/replica]\n"
                     "test: [synthetic/va]\nseeds: [0]\n")
-    assert main(["ablate", str(grid), "--out", str(tmp_path / "out")]) == 0
-    assert capsys.readouterr().out.endswith("# the tables\n")
+    assert main(["ablate", str(grid), "--out", str(tmp_path / "out")]) == 1
+    printed = capsys.readouterr().out
+    tables = (tmp_path / "out" / "tables.md").read_text()
+    assert printed.endswith(tables) and tables.startswith(f"# {grid}\n")
+    assert "0 of 1 cells finished; seeds [0]." in tables
 
 
 def test_an_edited_grid_keeps_the_previous_outputs(tmp_path):

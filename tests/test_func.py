@@ -39,10 +39,12 @@ optimizer_pairs = st.sampled_from([
 ])
 
 
-@given(params=rst.param_lists(dtype=torch.float64), pair=optimizer_pairs, steps=st.integers(1, 6))
-def test_functional_optimizers_follow_torch_optim(params, pair, steps):
+@given(params=rst.param_lists(dtype=torch.float64), pair=optimizer_pairs, steps=st.integers(1, 6),
+       seed=st.integers(0, 2**32 - 1))
+def test_functional_optimizers_follow_torch_optim(params, pair, steps, seed):
     make_functional, make_torch = pair
-    targets = [torch.randn_like(p) for p in params]
+    generator = torch.Generator().manual_seed(seed)
+    targets = [torch.randn(p.shape, dtype=p.dtype, generator=generator) for p in params]
     torch_params = [nn.Parameter(p.detach().clone()) for p in params]
     torch_opt = make_torch(torch_params)
     opt = make_functional()

@@ -8,7 +8,6 @@ from hypothesis import strategies as st
 
 from reptile_opt import FineGrainedTasks, ReptileOptimizer
 from reptile_opt.functional import reptile_update
-from reptile_opt.reptile import is_plain_sgd
 from reptile_opt.testing import strategies as rst
 
 from .helpers import clone_params, inner_step, run_plain, targets_for
@@ -66,7 +65,17 @@ def test_meta_update_is_the_interpolation(params, name, lr, steps, meta_lr):
 
 
 class PseudoGradientSGD(torch.optim.SGD):
-    """Plain SGD that the lerp fast path does not recognise, so it gets θ_meta − θᴸ as .grad."""
+    """Plain SGD as the meta optimizer: not LerpSGD, so it gets θ_meta − θᴸ as .grad. It records
+    the .grad of every parameter at each step, the proof that the pseudo-gradient path ran."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.seen_grads: list[list[torch.Tensor | None]] = []
+
+    def step(self, closure=None):
+        self.seen_grads.append([p.grad if p.grad is None else p.grad.clone()
+                                for group in self.param_groups for p in group["params"]])
+        return super().step(closure)
 
 
 @given(**common, meta_lr=rst.meta_lrs())
@@ -75,16 +84,22 @@ def test_lerp_path_equals_explicit_sgd_meta_optimizer_and_reference(params, name
     reference, _ = reptile_run(params, name, lr, steps, meta_lr, foreach=False)
     sgd = functools.partial(PseudoGradientSGD, lr=meta_lr)
     explicit, opt = reptile_run(params, name, lr, steps, meta_lr, meta_optimizer=sgd)
-    assert not is_plain_sgd(opt.meta_optimizer)  # the pseudo-gradient path really ran
+    explored, _ = run_plain(params, targets_for(params), name, lr, steps)
+    # the pseudo-gradient path really ran: one meta step, each weight's .grad θ_meta − θᴸ
+    assert len(opt.meta_optimizer.seen_grads) == 1
+    for g, p, x in zip(opt.meta_optimizer.seen_grads[0], params, explored, strict=True):
+        assert g is not None and torch.equal(g, p.detach() - x)
     for f, r, e in zip(fast_path, reference, explicit, strict=True):
         assert torch.equal(f, r)
         tol = 1e-6 if f.dtype == torch.float32 else 1e-14
         torch.testing.assert_close(f, e, rtol=tol, atol=tol)
 
 
-@given(metas=rst.param_lists(dtype=rst.float_dtypes(low_precision=True)), meta_lr=rst.meta_lrs())
-def test_functional_foreach_equals_single_tensor(metas, meta_lr):
-    explored = [torch.randn_like(m) for m in metas]
+@given(metas=rst.param_lists(dtype=rst.float_dtypes(low_precision=True)), meta_lr=rst.meta_lrs(),
+       seed=st.integers(0, 2**32 - 1))
+def test_functional_foreach_equals_single_tensor(metas, meta_lr, seed):
+    generator = torch.Generator().manual_seed(seed)
+    explored = [torch.randn(m.shape, generator=generator, dtype=torch.float64).to(m.dtype) for m in metas]
     single = [m.detach().clone() for m in metas]
     fused = [m.detach().clone() for m in metas]
     reptile_update(single, explored, meta_lr, foreach=False)

@@ -240,11 +240,13 @@ def test_batches_with_mismatched_shapes_are_refused():
 # --- resizing: depth, mask, image and intrinsics sample the same pixel centres --------------
 
 
-@given(h=st.integers(1, 12), w=st.integers(1, 12), new_h=st.integers(1, 12), new_w=st.integers(1, 12))
-def test_resized_depth_is_taken_under_each_output_pixel_centre(h, w, new_h, new_w):
+@given(h=st.integers(1, 12), w=st.integers(1, 12), new_h=st.integers(1, 12), new_w=st.integers(1, 12),
+       seed=st.integers(0, 2**32 - 1))
+def test_resized_depth_is_taken_under_each_output_pixel_centre(h, w, new_h, new_w, seed):
     u = torch.arange(w, dtype=torch.float32).expand(1, h, w)
     v = torch.arange(h, dtype=torch.float32)[:, None].expand(1, h, w)
-    it = {"image": torch.rand(3, h, w), "depth": 1 + u + 100 * v, "valid": (u % 2 == 0) & (v % 3 != 1),
+    image = torch.rand(3, h, w, generator=torch.Generator().manual_seed(seed))
+    it = {"image": image, "depth": 1 + u + 100 * v, "valid": (u % 2 == 0) & (v % 3 != 1),
           "intrinsics": torch.tensor([[5.0, 0, 2.0], [0, 5.0, 1.0], [0, 0, 1]])}
     out = Resize((new_h, new_w))(it)
     # output pixel (i, j) sits at input coordinates ((j + 0.5)·w/new_w − 0.5, (i + 0.5)·h/new_h − 0.5)
