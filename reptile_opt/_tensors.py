@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterable
 from typing import Any
 
@@ -12,8 +13,8 @@ from torch.utils._foreach_utils import _has_foreach_support
 
 from .functional import on_device
 
-__all__ = ["Layout", "common_device_and_dtype", "copy_", "drop_non_finite_state", "layout",
-           "meta_copy", "meta_dtype", "regroup"]
+__all__ = ["Layout", "common_device_and_dtype", "copy_", "drop_non_finite_state", "layout", "local_tensors",
+           "meta_copy", "meta_dtype", "regroup", "sharded"]
 
 _HALF_DTYPES = (torch.float16, torch.bfloat16)
 
@@ -30,6 +31,28 @@ def common_device_and_dtype(tensors: list[Tensor]) -> tuple[torch.device, torch.
         return None
     device = tensors[0].device
     return (device, dtype) if on_device(tensors, device) else None
+
+
+def sharded(tensors: Iterable[Tensor]) -> bool:
+    """Whether any tensor is a DTensor (FSDP2's sharded parameters, tensor parallelism).
+
+    Without a DTensor in the process, ``torch.distributed.tensor`` was never imported: then the
+    answer is False at no cost, and reptile_opt never imports it itself.
+    """
+    module = sys.modules.get("torch.distributed.tensor")
+    return module is not None and any(isinstance(t, module.DTensor) for t in tensors)
+
+
+def local_tensors(tensors: list[Tensor]) -> list[Tensor]:
+    """Each DTensor's local shard (a view: writing it writes the DTensor), other tensors as they are.
+
+    The meta step's elementwise work (lerp, copy, the finiteness check) runs on the shards: the
+    meta weights are sharded as their parameters, so no communication is needed.
+    """
+    module = sys.modules.get("torch.distributed.tensor")
+    if module is None:
+        return tensors
+    return [t.to_local() if isinstance(t, module.DTensor) else t for t in tensors]
 
 
 def layout(tensors: list[Tensor]) -> Layout:

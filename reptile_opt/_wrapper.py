@@ -8,6 +8,7 @@ from __future__ import annotations
 import enum
 import numbers
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -20,12 +21,25 @@ from ._tensors import copy_
 from .errors import NonFiniteError
 from .functional import all_finite
 
-__all__ = ["STATE_VERSION", "StepOutcome", "WrappedOptimizer", "check_header", "check_inner", "check_saved_count",
-           "check_saved_optimizer", "wrapped_chain"]
+__all__ = ["STATE_VERSION", "StepOutcome", "WrappedOptimizer", "WrapperState", "check_header", "check_inner",
+           "check_saved_count", "check_saved_optimizer", "wrapped_chain"]
 
 # The version of every wrapper's state_dict format; load_state_dict reads this one only.
 STATE_VERSION = 1
 NONFINITE_POLICIES = ("raise", "skip")
+HEADER = "reptile_opt"  # the first param group's entry holding the wrapper's own state
+PREFIX = "reptile_opt."  # a parameter's entries that are the wrapper's, not the inner optimizer's
+META_PREFIX = PREFIX + "meta."  # ... of the meta optimizer
+META_GROUP = PREFIX + "meta_group"  # a group's meta optimizer options
+
+
+@dataclass
+class WrapperState:
+    """A wrapper's own state, beside its inner optimizer's."""
+
+    header: dict[str, Any]  # counters, hyperparameters, types: the first group's "reptile_opt"
+    per_param: list[dict[str, Any]]  # tensors kept per parameter, in the inner optimizer's order
+    meta: dict[str, Any] | None = None  # the meta optimizer's state_dict, if the wrapper has one
 
 
 class StepOutcome(str, enum.Enum):
@@ -61,9 +75,10 @@ def check_saved_count(state_dict: dict[str, Any], key: str, owner: str, minimum:
 
 
 def check_header(state_dict: object, owner: str, keys: Sequence[str]) -> None:
-    """A state_dict of ``owner``'s kind and this version, holding ``keys``; else one line naming the field."""
+    """A state_dict (or a wrapper's header) of ``owner``'s kind and this version, holding ``keys``;
+    else one line naming the field."""
     if not isinstance(state_dict, dict):
-        raise TypeError(f"Invalid {owner} state_dict: expected a dict, got {type(state_dict).__name__}")
+        raise ValueError(f"Invalid {owner} state_dict: not a reptile_opt state_dict (no 'kind')")
     kind = state_dict.get("kind")
     if kind != owner:
         what = f"a {kind}'s" if isinstance(kind, str) else "not a reptile_opt state_dict (no 'kind')"
@@ -225,25 +240,48 @@ class WrappedOptimizer(Optimizer):
         self.last_outcome = StepOutcome.STEPPED
         self._save_buffers()
 
-    # --- state_dict ------------------------------------------------------------------------
+    # --- state_dict ----------------------------------------------------------------------
+    #
+    # Laid out as torch.optim's ({"state": {param: {...}}, "param_groups": [...]}), so tools that
+    # re-key or reshard optimizer state by parameter (torch.distributed.checkpoint's
+    # get/set_optimizer_state_dict, FSDP) carry the wrapper's state with the inner optimizer's:
+    # per-parameter tensors (meta weights, θ⁰, accumulated gradients, the meta optimizer's state)
+    # sit in each parameter's entry under "reptile_opt." keys, the meta optimizer's group options
+    # in each group under "reptile_opt.meta_group", and everything else (kind, version, counters)
+    # in the first group under "reptile_opt".
 
     @eager
     def state_dict(self) -> dict[str, Any]:
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
         self._adopt_new_groups()
+        own = self._state()
+        inner = self.inner.state_dict()
+        keys = [k for g in inner["param_groups"] for k in g["params"]]
+        state = {k: dict(v) for k, v in inner["state"].items()}
+        groups = [dict(g) for g in inner["param_groups"]]
+        for key, extra in zip(keys, own.per_param, strict=False):
+            if extra:
+                state.setdefault(key, {}).update({PREFIX + name: value for name, value in extra.items()})
+        if own.meta is not None:
+            meta_keys = [k for g in own.meta["param_groups"] for k in g["params"]]
+            for key, meta_key in zip(keys, meta_keys, strict=True):
+                for name, value in own.meta["state"].get(meta_key, {}).items():
+                    state.setdefault(key, {})[f"{PREFIX}meta.{name}"] = value
+            for group, meta_group in zip(groups, own.meta["param_groups"], strict=True):
+                group[META_GROUP] = {k: v for k, v in meta_group.items() if k != "params"}
         saved_buffers = self._saved_buffers if self.module is not None else None
-        state_dict = {
+        groups[0][HEADER] = {
             "kind": type(self).__name__,
             "version": STATE_VERSION,
-            "inner": self.inner.state_dict(),
             "inner_type": type(self.inner).__qualname__,
             "param_shapes": [[list(p.shape) for p in g["params"]] for g in self.inner.param_groups],
             "skipped_steps": self.skipped_steps,
             "consecutive_skips": self._consecutive_skips,
             "buffers": None if saved_buffers is None else [b.clone() for b in saved_buffers],
-            **self._state(),
+            **own.header,
         }
+        state_dict: dict[str, Any] = {"state": state, "param_groups": groups}
         for post_hook in self._optimizer_state_dict_post_hooks.values():
             result = post_hook(self, state_dict)
             if result is not None:
@@ -252,25 +290,27 @@ class WrappedOptimizer(Optimizer):
 
     @eager
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        owner = type(self).__name__
         if not isinstance(state_dict, dict):
-            check_header(state_dict, type(self).__name__, ())
+            raise TypeError(f"Invalid {owner} state_dict: expected a dict, got {type(state_dict).__name__}")
         state_dict = dict(state_dict)
         for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
             result = pre_hook(self, state_dict)
             if result is not None:
                 state_dict = result
         self._adopt_new_groups()
-        self._check_common(state_dict)
-        self._check_state(state_dict)  # everything is checked before anything changes
-        self.inner.load_state_dict(state_dict["inner"])
-        self.skipped_steps = int(state_dict["skipped_steps"])
-        self._consecutive_skips = int(state_dict["consecutive_skips"])
-        if state_dict["buffers"] is not None and self.module is not None:
-            self._saved_buffers = [b.clone() for b in state_dict["buffers"]]
+        inner, own = self._split(state_dict)
+        self._check_common(own, inner)
+        self._check_state(own)  # everything is checked before anything changes
+        self.inner.load_state_dict(inner)
+        self.skipped_steps = int(own.header["skipped_steps"])
+        self._consecutive_skips = int(own.header["consecutive_skips"])
+        if own.header["buffers"] is not None and self.module is not None:
+            self._saved_buffers = [b.clone() for b in own.header["buffers"]]
         else:  # saved without a module: the buffers as they are now are the best start there is
             self._saved_buffers = None
             self._save_buffers()
-        self._load_state(state_dict)
+        self._load_state(own)
         self.last_outcome = None
         # torch.optim's load_state_dict gives the inner optimizer new group dicts and a new state
         # dict; share those, so schedulers and tools acting on this optimizer still reach them.
@@ -279,41 +319,91 @@ class WrappedOptimizer(Optimizer):
         for post_hook in self._optimizer_load_state_dict_post_hooks.values():
             post_hook(self)
 
-    def _check_common(self, state_dict: dict[str, Any]) -> None:
+    def _split(self, state_dict: dict[str, Any]) -> tuple[dict[str, Any], WrapperState]:
+        """A state_dict() (its parameters keyed by index, or by name as DCP keys them) taken
+        apart into the inner optimizer's state_dict and the wrapper's own state."""
         owner = type(self).__name__
-        check_header(state_dict, owner, ("inner", "inner_type", "param_shapes", "skipped_steps", "consecutive_skips",
-                                         "buffers", *self.STATE_KEYS))
-        if state_dict["inner_type"] != type(self.inner).__qualname__:
-            raise ValueError(f"Invalid {owner} state_dict: inner_type {state_dict['inner_type']} state, but the "
+        state, groups = state_dict.get("state"), state_dict.get("param_groups")
+        if not isinstance(state, dict) or not isinstance(groups, list) or not groups or not all(
+                isinstance(g, dict) and isinstance(g.get("params"), list) for g in groups):
+            raise ValueError(f"Invalid {owner} state_dict: not an optimizer state_dict (no 'state' and "
+                             "'param_groups')")
+        header = groups[0].get(HEADER)
+        check_header(header, owner, ("inner_type", "param_shapes", "skipped_steps", "consecutive_skips",
+                                     "buffers", *self.STATE_KEYS))
+        keys = [k for g in groups for k in g["params"]]
+        inner_state = {}
+        for key, entry in state.items():
+            if not isinstance(entry, dict):
+                raise ValueError(f"Invalid {owner} state_dict: state[{key!r}] is not a dict")
+            kept = {name: value for name, value in entry.items() if not str(name).startswith(PREFIX)}
+            if kept:
+                inner_state[key] = kept
+        inner = {"state": inner_state,
+                 "param_groups": [{k: v for k, v in g.items() if not str(k).startswith(HEADER)} for g in groups]}
+        per_param = [{name[len(PREFIX):]: value for name, value in state.get(key, {}).items()
+                      if str(name).startswith(PREFIX) and not str(name).startswith(META_PREFIX)} for key in keys]
+        meta = None
+        if all(META_GROUP in g for g in groups):
+            meta_groups, start = [], 0
+            for g in groups:
+                meta_groups.append({**g[META_GROUP], "params": list(range(start, start + len(g["params"])))})
+                start += len(g["params"])
+            meta_state = {}
+            for index, key in enumerate(keys):
+                entry = {name[len(META_PREFIX):]: value for name, value in state.get(key, {}).items()
+                         if str(name).startswith(META_PREFIX)}
+                if entry:
+                    meta_state[index] = entry
+            meta = {"state": meta_state, "param_groups": meta_groups}
+        return inner, WrapperState(dict(header), per_param, meta)
+
+    def _check_common(self, own: WrapperState, inner: dict[str, Any]) -> None:
+        owner = type(self).__name__
+        header = own.header
+        if header["inner_type"] != type(self.inner).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: inner_type {header['inner_type']} state, but the "
                              f"inner optimizer here is {type(self.inner).__qualname__}")
         shapes = [[list(p.shape) for p in g["params"]] for g in self.inner.param_groups]
-        if state_dict["param_shapes"] != shapes:
-            raise ValueError(f"Invalid {owner} state_dict: param_shapes {_shapes(state_dict['param_shapes'])} "
+        if header["param_shapes"] != shapes:
+            raise ValueError(f"Invalid {owner} state_dict: param_shapes {_shapes(header['param_shapes'])} "
                              f"do not match this optimizer's {_shapes(shapes)}")
-        check_saved_optimizer(state_dict["inner"], self.inner, "inner", owner)
+        check_saved_optimizer(inner, self.inner, "param_groups", owner)
         for key in ("skipped_steps", "consecutive_skips"):
-            check_saved_count(state_dict, key, owner)
-        buffers = state_dict["buffers"]
+            check_saved_count(header, key, owner)
+        buffers = header["buffers"]
         if buffers is not None and self.module is not None:
             live = self._buffers()
             if not isinstance(buffers, list) or len(buffers) != len(live) or not all(
                     isinstance(s, Tensor) and s.shape == b.shape for s, b in zip(buffers, live, strict=True)):
                 raise ValueError(f"Invalid {owner} state_dict: buffers do not match the module's buffers")
 
-    def _check_equal(self, state_dict: dict[str, Any], key: str, live: int) -> None:
+    def _check_equal(self, header: dict[str, Any], key: str, live: int) -> None:
         """A saved hyperparameter that fixes the trajectory must be the live one."""
-        saved = check_saved_count(state_dict, key, type(self).__name__, minimum=1)
+        saved = check_saved_count(header, key, type(self).__name__, minimum=1)
         if saved != live:
             raise ValueError(f"Invalid {type(self).__name__} state_dict: {key} {saved}, but this optimizer's "
                              f"is {live}")
 
-    def _state(self) -> dict[str, Any]:
+    def _check_meta(self, own: WrapperState, meta_optimizer: Optimizer) -> dict[str, Any]:
+        """The saved meta optimizer state, of the live meta optimizer's type."""
+        owner = type(self).__name__
+        saved_type = own.header["meta_optimizer_type"]
+        if saved_type != type(meta_optimizer).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {saved_type} state, but the meta "
+                             f"optimizer here is {type(meta_optimizer).__qualname__}")
+        if own.meta is None:
+            raise ValueError(f"Invalid {owner} state_dict: its param groups hold no {META_GROUP}")
+        check_saved_optimizer(own.meta, meta_optimizer, "meta_optimizer", owner)
+        return own.meta
+
+    def _state(self) -> WrapperState:
         raise NotImplementedError
 
-    def _check_state(self, state_dict: dict[str, Any]) -> None:
+    def _check_state(self, own: WrapperState) -> None:
         """Refuse (ValueError naming the field) what ``_load_state`` could not load; change nothing."""
 
-    def _load_state(self, state_dict: dict[str, Any]) -> None:
+    def _load_state(self, own: WrapperState) -> None:
         raise NotImplementedError
 
     def __getstate__(self) -> dict[str, Any]:

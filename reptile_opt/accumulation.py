@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
-from typing import Any, overload
+from typing import overload
 
 import torch
 from torch import Tensor, nn
@@ -17,7 +17,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.optim import Optimizer
 
 from ._checks import check_count
-from ._wrapper import StepOutcome, WrappedOptimizer, check_inner, check_saved_count, wrapped_chain
+from ._wrapper import StepOutcome, WrappedOptimizer, WrapperState, check_inner, check_saved_count, wrapped_chain
 from .functional import all_finite
 
 __all__ = ["GradientAccumulation"]
@@ -60,7 +60,7 @@ class GradientAccumulation(WrappedOptimizer):
     optimizer stepped, ``SKIPPED`` when the window was dropped.
     """
 
-    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "accumulated_grads", "losses_finite")
+    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "losses_finite")
     UPDATE = "accumulation window"
 
     def __init__(self, inner: Optimizer, accumulation_steps: int, *, on_nonfinite: str = "raise",
@@ -187,44 +187,45 @@ class GradientAccumulation(WrappedOptimizer):
 
         return window_closure
 
-    def _state(self) -> dict[str, Any]:
+    def _state(self) -> WrapperState:
         # Mid-window, the gradients summed so far are part of the state: resuming needs them.
-        grads = [p.grad for p in self._params()] if self.micro_step_count else []
-        return {
-            "accumulation_steps": self.accumulation_steps,
-            "micro_step_count": self.micro_step_count,
-            "window_count": self.window_count,
-            "accumulated_grads": grads,
-            "losses_finite": self._losses_finite,
-        }
+        grads = [{"grad": p.grad} if self.micro_step_count and p.grad is not None else {} for p in self._params()]
+        return WrapperState(
+            header={"accumulation_steps": self.accumulation_steps, "micro_step_count": self.micro_step_count,
+                    "window_count": self.window_count, "losses_finite": self._losses_finite},
+            per_param=grads,
+        )
 
-    def _check_state(self, state_dict: dict[str, Any]) -> None:
-        owner = "GradientAccumulation"
-        self._check_equal(state_dict, "accumulation_steps", self.accumulation_steps)
-        micro = check_saved_count(state_dict, "micro_step_count", owner)
-        check_saved_count(state_dict, "window_count", owner)
+    def _check_state(self, own: WrapperState) -> None:
+        owner, header = "GradientAccumulation", own.header
+        self._check_equal(header, "accumulation_steps", self.accumulation_steps)
+        micro = check_saved_count(header, "micro_step_count", owner)
+        check_saved_count(header, "window_count", owner)
         if micro >= self.accumulation_steps:
             raise ValueError(f"Invalid {owner} state_dict: micro_step_count {micro} must be below "
                              f"accumulation_steps {self.accumulation_steps}")
-        if not isinstance(state_dict["losses_finite"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: losses_finite {state_dict['losses_finite']!r} is not a bool")
-        grads, params = state_dict["accumulated_grads"], self._params()
-        if not isinstance(grads, list) or len(grads) != (len(params) if micro else 0):
-            raise ValueError(f"Invalid {owner} state_dict: accumulated_grads holds "
-                             f"{len(grads) if isinstance(grads, list) else type(grads).__name__} gradients "
-                             f"{micro} micro-steps into a window of {len(params)} parameters")
-        for g, p in zip(grads, params, strict=False):  # none at a window boundary
-            if g is not None and (not isinstance(g, Tensor) or g.shape != p.shape):
-                raise ValueError(f"Invalid {owner} state_dict: accumulated_grads holds a gradient of shape "
+        if not isinstance(header["losses_finite"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: losses_finite {header['losses_finite']!r} is not a bool")
+        for entry, p in zip(own.per_param, self._params(), strict=True):
+            g = entry.get("grad")
+            if g is None:
+                continue
+            if not micro:
+                raise ValueError(f"Invalid {owner} state_dict: a grad at a window boundary (micro_step_count 0)")
+            if not isinstance(g, Tensor) or g.shape != p.shape:
+                raise ValueError(f"Invalid {owner} state_dict: a grad of shape "
                                  f"{tuple(g.shape) if isinstance(g, Tensor) else type(g).__name__} for a "
                                  f"parameter of shape {tuple(p.shape)}")
 
-    def _load_state(self, state_dict: dict[str, Any]) -> None:
-        self.micro_step_count = int(state_dict["micro_step_count"])
-        self.window_count = int(state_dict["window_count"])
-        self._losses_finite = state_dict["losses_finite"]
-        for p, g in zip(self._params(), state_dict["accumulated_grads"], strict=False):  # none at a boundary
-            p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
+    def _load_state(self, own: WrapperState) -> None:
+        header = own.header
+        self.micro_step_count = int(header["micro_step_count"])
+        self.window_count = int(header["window_count"])
+        self._losses_finite = header["losses_finite"]
+        if self.micro_step_count:  # mid-window: the gradients summed so far
+            for p, entry in zip(self._params(), own.per_param, strict=True):
+                g = entry.get("grad")
+                p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
 
     def __repr__(self) -> str:
         return (

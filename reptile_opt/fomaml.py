@@ -25,9 +25,9 @@ from ._tensors import drop_non_finite_state
 from ._wrapper import (
     StepOutcome,
     WrappedOptimizer,
+    WrapperState,
     check_inner,
     check_saved_count,
-    check_saved_optimizer,
     wrapped_chain,
 )
 from .functional import all_finite
@@ -79,8 +79,8 @@ class FirstOrderMAML(WrappedOptimizer):
     ``SKIPPED`` after the meta step.
     """
 
-    STATE_KEYS = ("meta_optimizer", "meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count",
-                  "steps_in_iteration", "start", "losses_finite")
+    STATE_KEYS = ("meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count", "steps_in_iteration",
+                  "losses_finite")
     UPDATE = "meta step"
 
     def __init__(
@@ -193,45 +193,44 @@ class FirstOrderMAML(WrappedOptimizer):
             return "non-finite buffers"
         return None
 
-    def _state(self) -> dict[str, Any]:
-        return {"meta_optimizer": self.meta_optimizer.state_dict(),
-                "meta_optimizer_type": type(self.meta_optimizer).__qualname__,
-                "inner_steps": self.inner_steps,
-                "inner_step_count": self.inner_step_count, "meta_step_count": self.meta_step_count,
-                "steps_in_iteration": self._steps_in_iteration,
-                "start": None if self._start is None else [s.clone() for s in self._start],
-                "losses_finite": self._losses_finite}
+    def _state(self) -> WrapperState:
+        start = self._start or []
+        return WrapperState(
+            header={"meta_optimizer_type": type(self.meta_optimizer).__qualname__, "inner_steps": self.inner_steps,
+                    "inner_step_count": self.inner_step_count, "meta_step_count": self.meta_step_count,
+                    "steps_in_iteration": self._steps_in_iteration, "losses_finite": self._losses_finite},
+            per_param=[{"start": start[i].clone()} if i < len(start) else {} for i in range(len(self._params()))],
+            meta=self.meta_optimizer.state_dict(),
+        )
 
-    def _check_state(self, state_dict: dict[str, Any]) -> None:
-        owner = "FirstOrderMAML"
-        self._check_equal(state_dict, "inner_steps", self.inner_steps)
+    def _check_state(self, own: WrapperState) -> None:
+        owner, header = "FirstOrderMAML", own.header
+        self._check_equal(header, "inner_steps", self.inner_steps)
         for key in ("inner_step_count", "meta_step_count"):
-            check_saved_count(state_dict, key, owner)
-        steps = check_saved_count(state_dict, "steps_in_iteration", owner)
-        start = state_dict["start"]
-        if (start is None) != (steps == 0) or steps > self.inner_steps:
+            check_saved_count(header, key, owner)
+        steps = check_saved_count(header, "steps_in_iteration", owner)
+        start = [entry["start"] for entry in own.per_param if "start" in entry]
+        if bool(start) != (steps > 0) or steps > self.inner_steps:
             raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {steps} into a meta-iteration "
-                             f"of {self.inner_steps}, with{'out' if start is None else ''} its θ⁰")
-        if start is not None and (not isinstance(start, list) or not all(isinstance(s, Tensor) for s in start)
-                                  or [tuple(s.shape) for s in start] != [tuple(p.shape) for p in
-                                                                         self._params()[:len(start)]]):
+                             f"of {self.inner_steps}, with{'' if start else 'out'} its θ⁰ (start)")
+        if not all(isinstance(s, Tensor) for s in start) or \
+                [tuple(s.shape) for s in start] != [tuple(p.shape) for p in self._params()[:len(start)]]:
             raise ValueError(f"Invalid {owner} state_dict: start (θ⁰) does not match the parameters' shapes")
-        if state_dict["meta_optimizer_type"] != type(self.meta_optimizer).__qualname__:
-            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {state_dict['meta_optimizer_type']} "
-                             f"state, but the meta optimizer here is {type(self.meta_optimizer).__qualname__}")
-        check_saved_optimizer(state_dict["meta_optimizer"], self.meta_optimizer, "meta_optimizer", owner)
-        if not isinstance(state_dict["losses_finite"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: losses_finite {state_dict['losses_finite']!r} is not a bool")
+        self._check_meta(own, self.meta_optimizer)
+        if not isinstance(header["losses_finite"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: losses_finite {header['losses_finite']!r} is not a bool")
 
-    def _load_state(self, state_dict: dict[str, Any]) -> None:
-        self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
-        self.inner_step_count = int(state_dict["inner_step_count"])
-        self.meta_step_count = int(state_dict["meta_step_count"])
-        self._steps_in_iteration = int(state_dict["steps_in_iteration"])
-        self._losses_finite = state_dict["losses_finite"]
-        start = state_dict["start"]
-        self._start = None if start is None else \
-            [s.to(p.device, p.dtype, copy=True) for s, p in zip(start, self._params(), strict=False)]
+    def _load_state(self, own: WrapperState) -> None:
+        assert own.meta is not None  # _check_state refused a state without it
+        self.meta_optimizer.load_state_dict(own.meta)
+        header = own.header
+        self.inner_step_count = int(header["inner_step_count"])
+        self.meta_step_count = int(header["meta_step_count"])
+        self._steps_in_iteration = int(header["steps_in_iteration"])
+        self._losses_finite = header["losses_finite"]
+        start = [(entry["start"], p) for entry, p in zip(own.per_param, self._params(), strict=True)
+                 if "start" in entry]
+        self._start = [s.to(p.device, p.dtype, copy=True) for s, p in start] if start else None
 
     def __repr__(self) -> str:
         return (f"FirstOrderMAML(inner={type(self.inner).__name__}, inner_steps={self.inner_steps}, "

@@ -36,6 +36,7 @@ from ._tensors import (
     copy_,
     drop_non_finite_state,
     layout,
+    local_tensors,
     meta_copy,
     meta_dtype,
     regroup,
@@ -43,9 +44,9 @@ from ._tensors import (
 from ._wrapper import (
     StepOutcome,
     WrappedOptimizer,
+    WrapperState,
     check_inner,
     check_saved_count,
-    check_saved_optimizer,
     wrapped_chain,
 )
 from .distributed import all_reduce_mean, check_process_group
@@ -122,8 +123,8 @@ class ReptileOptimizer(WrappedOptimizer):
     interpolated nor reset, and their meta copy follows them.
     """
 
-    STATE_KEYS = ("meta_optimizer", "meta_optimizer_type", "meta_weights", "inner_steps", "inner_step_count",
-                  "meta_step_count", "steps_in_iteration", "losses_finite")
+    STATE_KEYS = ("meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count", "steps_in_iteration",
+                  "losses_finite")
     UPDATE = "meta step"
 
     def __init__(
@@ -460,25 +461,23 @@ class ReptileOptimizer(WrappedOptimizer):
 
     # --- state_dict ----------------------------------------------------------------------
 
-    def _state(self) -> dict[str, Any]:
+    def _state(self) -> WrapperState:
         self._follow_params()
         flag = None if self._losses_finite is None else bool(self._losses_finite)
-        return {
-            "meta_optimizer": self.meta_optimizer.state_dict(),
-            "meta_optimizer_type": type(self.meta_optimizer).__qualname__,
-            "meta_weights": [list(weights) for weights in self._meta_groups],
-            "inner_steps": self.inner_steps,
-            "inner_step_count": self.inner_step_count,
-            "meta_step_count": self.meta_step_count,
-            "steps_in_iteration": self._steps_in_iteration,
-            "losses_finite": flag,
-        }
+        return WrapperState(
+            header={"meta_optimizer_type": type(self.meta_optimizer).__qualname__,
+                    "inner_steps": self.inner_steps, "inner_step_count": self.inner_step_count,
+                    "meta_step_count": self.meta_step_count, "steps_in_iteration": self._steps_in_iteration,
+                    "losses_finite": flag},
+            per_param=[{"meta_weight": m} for m in self.meta_parameters()],
+            meta=self.meta_optimizer.state_dict(),
+        )
 
-    def _check_state(self, state_dict: dict[str, Any]) -> None:
-        owner = "ReptileOptimizer"
+    def _check_state(self, own: WrapperState) -> None:
+        owner, header = "ReptileOptimizer", own.header
         self._follow_params()
-        self._check_equal(state_dict, "inner_steps", self.inner_steps)
-        counts = {key: check_saved_count(state_dict, key, owner)
+        self._check_equal(header, "inner_steps", self.inner_steps)
+        counts = {key: check_saved_count(header, key, owner)
                   for key in ("inner_step_count", "meta_step_count", "steps_in_iteration")}
         if counts["steps_in_iteration"] >= self.inner_steps:
             raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
@@ -486,28 +485,30 @@ class ReptileOptimizer(WrappedOptimizer):
         if counts["steps_in_iteration"] > counts["inner_step_count"]:
             raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
                              f"exceeds inner_step_count {counts['inner_step_count']}")
-        flag = state_dict["losses_finite"]
+        flag = header["losses_finite"]
         if flag is not None and not isinstance(flag, bool):
             raise ValueError(f"Invalid {owner} state_dict: losses_finite {flag!r} is not a bool")
-        if state_dict["meta_optimizer_type"] != type(self.meta_optimizer).__qualname__:
-            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {state_dict['meta_optimizer_type']} "
-                             f"state, but the meta optimizer here is {type(self.meta_optimizer).__qualname__}")
-        check_saved_optimizer(state_dict["meta_optimizer"], self.meta_optimizer, "meta_optimizer", owner)
-        saved = state_dict["meta_weights"]
-        _check_saved_weights(saved, self._meta_groups)
-        if not all_finite([t for g in saved for t in g]):
-            raise ValueError(f"Invalid {owner} state_dict: meta_weights are not all finite")
+        self._check_meta(own, self.meta_optimizer)
+        saved = [entry.get("meta_weight") for entry in own.per_param]
+        for src, dst in zip(saved, self.meta_parameters(), strict=True):
+            if not isinstance(src, Tensor) or src.shape != dst.shape:
+                shape = tuple(src.shape) if isinstance(src, Tensor) else type(src).__name__
+                raise ValueError(f"Invalid {owner} state_dict: a meta_weight of shape {shape} does not match "
+                                 f"{tuple(dst.shape)}")
+        if not all_finite(local_tensors([t for t in saved if t is not None])):
+            raise ValueError(f"Invalid {owner} state_dict: meta_weight values are not all finite")
 
-    def _load_state(self, state_dict: dict[str, Any]) -> None:
-        self.meta_optimizer.load_state_dict(state_dict["meta_optimizer"])
+    def _load_state(self, own: WrapperState) -> None:
+        assert own.meta is not None  # _check_state refused a state without it
+        self.meta_optimizer.load_state_dict(own.meta)
         with torch.no_grad():
-            for saved_group, weights in zip(state_dict["meta_weights"], self._meta_groups, strict=True):
-                for src, dst in zip(saved_group, weights, strict=True):
-                    dst.copy_(src)
-        self.inner_step_count = int(state_dict["inner_step_count"])
-        self.meta_step_count = int(state_dict["meta_step_count"])
-        self._steps_in_iteration = int(state_dict["steps_in_iteration"])
-        flag = state_dict["losses_finite"]
+            for entry, dst in zip(own.per_param, self.meta_parameters(), strict=True):
+                dst.copy_(entry["meta_weight"])
+        header = own.header
+        self.inner_step_count = int(header["inner_step_count"])
+        self.meta_step_count = int(header["meta_step_count"])
+        self._steps_in_iteration = int(header["steps_in_iteration"])
+        flag = header["losses_finite"]
         self._losses_finite = None if flag is None else torch.tensor(flag)
 
     def __repr__(self) -> str:
@@ -517,20 +518,3 @@ class ReptileOptimizer(WrappedOptimizer):
             f"(lr={self.meta_optimizer.param_groups[0]['lr']}), "
             f"reset_inner_state={self.reset_inner_state}, on_nonfinite={self.on_nonfinite!r})"
         )
-
-
-def _check_saved_weights(saved: Any, meta_groups: list[list[Tensor]]) -> None:
-    if not isinstance(saved, list) or [len(g) for g in saved] != [len(g) for g in meta_groups]:
-        sizes = [len(g) for g in saved] if isinstance(saved, list) else type(saved).__name__
-        raise ValueError(
-            f"Invalid ReptileOptimizer state_dict: meta_weights group sizes {sizes} do not match "
-            f"this optimizer's {[len(g) for g in meta_groups]}"
-        )
-    for saved_group, weights in zip(saved, meta_groups, strict=True):
-        for src, dst in zip(saved_group, weights, strict=True):
-            if not isinstance(src, Tensor) or src.shape != dst.shape:
-                shape = tuple(src.shape) if isinstance(src, Tensor) else type(src).__name__
-                raise ValueError(
-                    "Invalid ReptileOptimizer state_dict: a meta weight of shape "
-                    f"{shape} does not match {tuple(dst.shape)}"
-                )

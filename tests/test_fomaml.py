@@ -136,7 +136,7 @@ def test_a_state_dict_of_another_kind_or_layout_is_refused_before_anything_chang
     opt = FirstOrderMAML(torch.optim.SGD(model.parameters(), lr=0.1), 2,
                          meta_optimizer=functools.partial(torch.optim.SGD, lr=0.2))
     inner = torch.optim.SGD(model.parameters(), lr=0.1)
-    with pytest.raises(ValueError, match="no 'kind'"):  # the recipes' former {"inner", "meta"} format
+    with pytest.raises(ValueError, match="not an optimizer state_dict"):  # the recipes' former {"inner", "meta"}
         opt.load_state_dict({"inner": inner.state_dict(), "meta": inner.state_dict()})
     with pytest.raises(ValueError, match="inner_steps 3, but this optimizer's is 2"):
         opt.load_state_dict(FirstOrderMAML(torch.optim.SGD(model.parameters(), lr=0.1), 3).state_dict())

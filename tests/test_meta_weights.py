@@ -63,8 +63,8 @@ def test_continuation_is_bit_identical(meta_optimizer, foreach):
         runs.append((snapshot(model, opt), opt.state_dict()))
     (plain, plain_sd), (swapped, swapped_sd) = runs
     assert identical(plain[0], swapped[0]) and identical(plain[1], swapped[1])
-    assert identical(list(plain_sd["inner"]["state"][0].values()), list(swapped_sd["inner"]["state"][0].values()))
-    assert plain_sd["steps_in_iteration"] == swapped_sd["steps_in_iteration"]
+    assert identical(list(plain_sd["state"][0].values()), list(swapped_sd["state"][0].values()))
+    assert plain_sd["param_groups"][0]["reptile_opt"] == swapped_sd["param_groups"][0]["reptile_opt"]
 
 
 def test_the_block_sees_the_meta_weights_and_the_explored_buffers():

@@ -207,7 +207,7 @@ def test_model_double_after_meta_steps_moves_the_meta_optimizer_state_too():
         state = opt.meta_optimizer.state[s]
         assert s.dtype == state["exp_avg"].dtype == state["exp_avg_sq"].dtype == torch.float64
     sd = opt.state_dict()
-    assert all(t.dtype == torch.float64 for t in sd["meta_weights"][0])
+    assert all(entry["reptile_opt.meta_weight"].dtype == torch.float64 for entry in sd["state"].values())
 
 
 # --- groups added to the inner optimizer -----------------------------------------------------
@@ -250,17 +250,23 @@ def test_a_checkpoint_of_another_inner_steps_is_refused():
     assert (opt.inner_steps, opt.inner_step_count) == (2, 0)
 
 
+def header(state_dict):
+    """The wrapper's own entries of a state_dict (docs: the wrapper contract)."""
+    return state_dict["param_groups"][0]["reptile_opt"]
+
+
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda sd: sd.update(steps_in_iteration=3), "steps_in_iteration 3 must be below inner_steps 3"),
-        (lambda sd: sd.update(inner_steps=1), "inner_steps 1, but this optimizer's is 3"),
-        (lambda sd: sd.update(meta_step_count=-1), "meta_step_count -1"),
-        (lambda sd: sd.update(inner_step_count=0), "exceeds inner_step_count 0"),
-        (lambda sd: sd.update(skipped_steps=1.5), "skipped_steps 1.5"),
-        (lambda sd: sd.update(inner_steps=0), "inner_steps 0"),
-        (lambda sd: sd["meta_weights"][0][1].fill_(float("nan")), "meta_weights are not all finite"),
-        (lambda sd: sd.update(losses_finite="yes"), "losses_finite"),
+        (lambda sd: header(sd).update(steps_in_iteration=3), "steps_in_iteration 3 must be below inner_steps 3"),
+        (lambda sd: header(sd).update(inner_steps=1), "inner_steps 1, but this optimizer's is 3"),
+        (lambda sd: header(sd).update(meta_step_count=-1), "meta_step_count -1"),
+        (lambda sd: header(sd).update(inner_step_count=0), "exceeds inner_step_count 0"),
+        (lambda sd: header(sd).update(skipped_steps=1.5), "skipped_steps 1.5"),
+        (lambda sd: header(sd).update(inner_steps=0), "inner_steps 0"),
+        (lambda sd: sd["state"][1]["reptile_opt.meta_weight"].fill_(float("nan")), "meta_weight values are not all"),
+        (lambda sd: sd["state"][1].pop("reptile_opt.meta_weight"), "a meta_weight of shape NoneType"),
+        (lambda sd: header(sd).update(losses_finite="yes"), "losses_finite"),
     ],
 )
 def test_inconsistent_checkpoints_are_refused_before_anything_changes(edit, message):
@@ -272,8 +278,7 @@ def test_inconsistent_checkpoints_are_refused_before_anything_changes(edit, mess
     with pytest.raises(ValueError, match=message):
         opt.load_state_dict(sd)
     after = opt.state_dict()
-    assert after["inner"] == before["inner"] and after["inner_step_count"] == 0
-    assert same(before["meta_weights"][0], after["meta_weights"][0])
+    assert repr(after) == repr(before)
 
 
 def test_a_meta_optimizer_state_of_another_kind_is_refused():
@@ -287,11 +292,12 @@ def test_a_meta_optimizer_state_of_another_kind_is_refused():
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda sd: sd.pop("version"), "version None; this reptile_opt reads version 1"),
-    (lambda sd: sd.update(version=2), "version 2"),
-    (lambda sd: sd.pop("kind"), "no 'kind'"),
-    (lambda sd: sd.update(kind="GradientAccumulation"), "kind: it is a GradientAccumulation's"),
-    (lambda sd: sd.pop("skipped_steps"), r"missing keys \['skipped_steps'\]"),
+    (lambda sd: header(sd).pop("version"), "version None; this reptile_opt reads version 1"),
+    (lambda sd: header(sd).update(version=2), "version 2"),
+    (lambda sd: header(sd).pop("kind"), "no 'kind'"),
+    (lambda sd: sd["param_groups"][0].pop("reptile_opt"), "no 'kind'"),
+    (lambda sd: header(sd).update(kind="GradientAccumulation"), "kind: it is a GradientAccumulation's"),
+    (lambda sd: header(sd).pop("skipped_steps"), r"missing keys \['skipped_steps'\]"),
 ])
 def test_a_state_dict_of_another_kind_version_or_shape_is_refused(edit, message):
     _, saved = trained()

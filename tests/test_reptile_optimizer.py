@@ -287,7 +287,7 @@ def test_load_state_dict_refuses_a_mismatched_checkpoint():
     other = ReptileOptimizer(torch.optim.SGD(model[0].parameters(), lr=0.1), 2)
     with pytest.raises(ValueError, match="param_shapes"):
         opt.load_state_dict(other.state_dict())
-    with pytest.raises(ValueError, match="no 'kind'"):
+    with pytest.raises(ValueError, match="not an optimizer state_dict"):
         opt.load_state_dict({"inner": {}})
 
 
@@ -326,8 +326,8 @@ def test_resume_in_a_fresh_process_mid_iteration_is_bit_exact(tmp_path):
     resumed = torch.load(tmp_path / "resumed.pt", weights_only=True)
     for key, value in straight["model"].items():
         assert torch.equal(value, resumed["model"][key]), key
-    for a, b in zip(straight["opt"]["meta_weights"][0], resumed["opt"]["meta_weights"][0], strict=True):
-        assert torch.equal(a, b)
+    for key, entry in straight["opt"]["state"].items():
+        assert torch.equal(entry["reptile_opt.meta_weight"], resumed["opt"]["state"][key]["reptile_opt.meta_weight"])
 
 
 def test_closure_based_inner_optimizer_lbfgs():

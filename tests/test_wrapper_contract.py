@@ -129,6 +129,20 @@ def test_an_added_param_group_is_trained(kind):
     assert all(moved)
 
 
+def header(state_dict: dict) -> dict:
+    """The wrapper's own entries: the first param group's "reptile_opt" (docs: the wrapper contract)."""
+    return state_dict["param_groups"][0]["reptile_opt"]
+
+
+def edited(state_dict: dict, drop: str | None = None, **changes) -> dict:
+    """A deep copy of ``state_dict`` with its header changed (or one of its keys dropped)."""
+    state_dict = copy.deepcopy(state_dict)
+    header(state_dict).update(changes)
+    if drop is not None:
+        del header(state_dict)[drop]
+    return state_dict
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_a_foreign_or_mismatched_state_dict_is_refused_in_one_line_before_anything_changes(kind):
     model = bn_model()
@@ -142,20 +156,44 @@ def test_a_foreign_or_mismatched_state_dict_is_refused_in_one_line_before_anythi
     count = {"reptile": "inner_steps", "accumulation": "accumulation_steps", "fomaml": "inner_steps"}[kind]
     edits = [
         (wrap(other_kind, bn_model()).state_dict(), "kind: it is a "),
-        ({**saved, "version": 0}, "version 0"),
-        ({**saved, count: 3}, f"{count} 3, but this optimizer's is 2"),
+        (edited(saved, version=0), "version 0"),
+        (edited(saved, **{count: 3}), f"{count} 3, but this optimizer's is 2"),
         (wrap(kind, torch.nn.Linear(3, 2)).state_dict(), "param_shapes"),
         (wrap(kind, bn_model(), inner="adamw").state_dict(), "inner_type AdamW"),
-        ({k: v for k, v in saved.items() if k != "skipped_steps"}, "missing keys"),
+        (edited(saved, drop="skipped_steps"), "missing keys"),
+        (torch.optim.SGD(model.parameters(), lr=0.1).state_dict(), "no 'kind'"),
+        ({"inner": {}}, "not an optimizer state_dict"),
     ]
     for bad, message in edits:
         with pytest.raises(ValueError, match=message) as error:
             fresh.load_state_dict(bad)
         assert "\n" not in str(error.value) and str(error.value).startswith(f"Invalid {type(fresh).__name__}")
         after = fresh.state_dict()
-        assert torch.equal(torch.tensor([after["skipped_steps"]]), torch.tensor([before["skipped_steps"]]))
-        assert repr(after["inner"]) == repr(before["inner"])
+        assert header(after)["skipped_steps"] == header(before)["skipped_steps"]
+        assert repr(after["state"]) == repr(before["state"])
     fresh.load_state_dict(saved)  # its own kind loads
+    assert repr(fresh.state_dict()["state"]) == repr(saved["state"])
+
+
+def test_the_state_dict_is_laid_out_as_torch_optims():
+    """{"state": {param: ...}, "param_groups": [...]}: tools that re-key optimizer state by
+    parameter (torch.distributed.checkpoint) carry the wrapper's state along."""
+    model = bn_model()
+    opt = wrap("reptile", model, inner="adamw")
+    train(model, opt, range(3))
+    saved = opt.state_dict()
+    assert set(saved) == {"state", "param_groups"}
+    entry = saved["state"][0]
+    assert {"exp_avg", "exp_avg_sq", "step", "reptile_opt.meta_weight"} <= set(entry)
+    assert header(saved)["kind"] == "ReptileOptimizer" and header(saved)["version"] == 1
+    assert "lr" in saved["param_groups"][0]["reptile_opt.meta_group"]
+    by_name = copy.deepcopy(saved)  # DCP keys parameters by name: loading maps them by position
+    names = [n for n, _ in model.named_parameters()]
+    by_name["state"] = {names[k]: v for k, v in by_name["state"].items()}
+    by_name["param_groups"][0]["params"] = names
+    fresh = wrap("reptile", bn_model(1), inner="adamw")
+    fresh.load_state_dict(by_name)
+    assert repr(fresh.state_dict()) == repr(saved)
 
 
 # ---- resume: a fresh process continues bit for bit ---------------------------------------------
