@@ -14,7 +14,7 @@ from torch.utils._foreach_utils import _has_foreach_support
 from .functional import on_device
 
 __all__ = ["Layout", "common_device_and_dtype", "copy_", "drop_non_finite_state", "layout", "local_tensors",
-           "meta_copy", "meta_dtype", "regroup", "sharded"]
+           "meta_copy", "meta_dtype", "poisoned_state", "regroup", "sharded"]
 
 _HALF_DTYPES = (torch.float16, torch.bfloat16)
 
@@ -103,3 +103,19 @@ def drop_non_finite_state(optimizer: Optimizer) -> None:
     """Forget the per-parameter state that holds NaN/inf (those parameters start afresh)."""
     for param in [p for p, s in optimizer.state.items() if _holds_non_finite(s)]:
         del optimizer.state[param]
+
+
+def poisoned_state(optimizer: Optimizer, params: list[Tensor]) -> list[int]:
+    """The indices (in ``params``) whose optimizer state holds NaN/inf, those values set to 0 in place.
+
+    The entries stay, with their structure, until the next step drops them: a state_dict taken
+    in between keeps the same keys (what torch.distributed.checkpoint's templates need)."""
+    poisoned = []
+    for index, param in enumerate(params):
+        state = optimizer.state.get(param)
+        if state and _holds_non_finite(state):
+            for value in state.values():
+                if isinstance(value, Tensor) and value.is_floating_point():
+                    value.nan_to_num_(0.0, 0.0, 0.0)
+            poisoned.append(index)
+    return poisoned

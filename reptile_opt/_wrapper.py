@@ -17,7 +17,7 @@ from torch.optim import Optimizer
 
 from ._checks import check_bool, check_choice, check_count
 from ._compile import eager, install_compile_support
-from ._tensors import copy_
+from ._tensors import copy_, poisoned_state
 from .errors import NonFiniteError
 from .functional import all_finite
 
@@ -92,6 +92,40 @@ def check_header(state_dict: object, owner: str, keys: Sequence[str]) -> None:
         raise ValueError(f"Invalid {owner} state_dict: missing keys {missing}")
 
 
+def materialize_state(optimizer: Optimizer) -> bool:
+    """Give an optimizer without state the structure of its state, as ``torch.distributed.checkpoint``
+    does (``_init_optim_state``): one step with zero gradients at lr 0, without hooks. True when it
+    now holds such placeholder state, which the wrapper drops before its next real step.
+
+    So a state_dict has the same keys before the first step as after it, and a fresh optimizer's
+    state_dict is a complete template for DCP to load a checkpoint into (DCP skips, silently, what
+    its template lacks). An optimizer whose step needs a closure (LBFGS) is left as it is.
+    """
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    if any(optimizer.state.values()) or not params or type(optimizer).__name__ == "ZeroRedundancyOptimizer":
+        return False
+    grads = [p.grad for p in params]
+    lrs = [g.get("lr") for g in optimizer.param_groups]
+    with torch.no_grad():
+        for p in params:
+            p.grad = torch.zeros_like(p) if p.requires_grad else None
+        for group in optimizer.param_groups:
+            if "lr" in group:
+                group["lr"] = torch.tensor(0.0) if isinstance(group["lr"], Tensor) else 0.0
+        try:
+            step = type(optimizer).step
+            getattr(step, "__wrapped__", step)(optimizer)  # torch's step wrapper runs the hooks: not for this
+        except (TypeError, RuntimeError):  # a step that needs a closure: no structure to give
+            return False
+        finally:
+            for group, lr in zip(optimizer.param_groups, lrs, strict=True):
+                if lr is not None:
+                    group["lr"] = lr
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g
+    return any(optimizer.state.values())
+
+
 def check_saved_optimizer(saved: Any, optimizer: Optimizer, key: str, owner: str) -> None:
     """``saved`` is an optimizer state_dict with ``optimizer``'s param group sizes."""
     groups = saved.get("param_groups") if isinstance(saved, dict) else None
@@ -154,10 +188,12 @@ class WrappedOptimizer(Optimizer):
         self._consecutive_skips = 0
         self._saved_buffers: list[Tensor] | None = None
         self._adopted_groups = len(inner.param_groups)
+        self._stale_state: list[int] = []  # parameters whose inner state the next inner step drops
         super().__init__(inner.param_groups, inner.defaults)
         self.param_groups = inner.param_groups
         self.state = inner.state
         self._save_buffers()
+        self._inner_fresh = False  # the inner state holds placeholders (materialize_state), dropped at the next step
 
     # --- param groups ----------------------------------------------------------------------
 
@@ -185,6 +221,40 @@ class WrappedOptimizer(Optimizer):
 
     def _params(self) -> list[Tensor]:
         return [p for group in self.inner.param_groups for p in group["params"]]
+
+    # The inner optimizer's state keeps its keys between steps (see materialize_state): placeholder
+    # state and poisoned entries (after a skip) are dropped right before the next inner step.
+
+    @eager
+    def _before_inner_step(self) -> None:
+        if self._inner_fresh:
+            self.inner.state.clear()
+            self._inner_fresh = False
+            self._stale_state = []
+        elif self._stale_state:
+            params = self._params()
+            for index in self._stale_state:
+                self.inner.state.pop(params[index], None)
+            self._stale_state = []
+
+    @eager
+    def _after_inner_step(self) -> None:
+        # A stateless inner optimizer (SGD without momentum) gets an empty entry per parameter:
+        # DCP's get_optimizer_state_dict steps an optimizer that shows no state, which would
+        # count an inner step of this one.
+        if not self.inner.state and type(self.inner).__name__ != "ZeroRedundancyOptimizer":
+            for p in self._params():
+                self.inner.state[p] = {}
+
+    def _materialize(self) -> None:
+        """Placeholder state where a sub-optimizer has none yet, so state_dict's keys never change."""
+        if materialize_state(self.inner):
+            self._inner_fresh = True
+
+    def _drop_poisoned_inner_state(self) -> None:
+        """Inner state holding NaN/inf: zeroed now, dropped before the next inner step (so those
+        parameters start the inner optimizer afresh, and a state_dict taken in between keeps its keys)."""
+        self._stale_state = sorted(set(self._stale_state) | set(poisoned_state(self.inner, self._params())))
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         self.inner.zero_grad(set_to_none=set_to_none)
@@ -255,6 +325,7 @@ class WrappedOptimizer(Optimizer):
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
         self._adopt_new_groups()
+        self._materialize()
         own = self._state()
         inner = self.inner.state_dict()
         keys = [k for g in inner["param_groups"] for k in g["params"]]
@@ -279,6 +350,8 @@ class WrappedOptimizer(Optimizer):
             "skipped_steps": self.skipped_steps,
             "consecutive_skips": self._consecutive_skips,
             "buffers": None if saved_buffers is None else [b.clone() for b in saved_buffers],
+            "inner_fresh": self._inner_fresh,
+            "stale_state": list(self._stale_state),
             **own.header,
         }
         state_dict: dict[str, Any] = {"state": state, "param_groups": groups}
@@ -305,6 +378,8 @@ class WrappedOptimizer(Optimizer):
         self.inner.load_state_dict(inner)
         self.skipped_steps = int(own.header["skipped_steps"])
         self._consecutive_skips = int(own.header["consecutive_skips"])
+        self._inner_fresh = own.header["inner_fresh"]
+        self._stale_state = list(own.header["stale_state"])
         if own.header["buffers"] is not None and self.module is not None:
             self._saved_buffers = [b.clone() for b in own.header["buffers"]]
         else:  # saved without a module: the buffers as they are now are the best start there is
@@ -330,7 +405,7 @@ class WrappedOptimizer(Optimizer):
                              "'param_groups')")
         header = groups[0].get(HEADER)
         check_header(header, owner, ("inner_type", "param_shapes", "skipped_steps", "consecutive_skips",
-                                     "buffers", *self.STATE_KEYS))
+                                     "buffers", "inner_fresh", "stale_state", *self.STATE_KEYS))
         keys = [k for g in groups for k in g["params"]]
         inner_state = {}
         for key, entry in state.items():
@@ -371,6 +446,11 @@ class WrappedOptimizer(Optimizer):
         check_saved_optimizer(inner, self.inner, "param_groups", owner)
         for key in ("skipped_steps", "consecutive_skips"):
             check_saved_count(header, key, owner)
+        if not isinstance(header["inner_fresh"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: inner_fresh {header['inner_fresh']!r} is not a bool")
+        stale, count = header["stale_state"], sum(len(g["params"]) for g in self.inner.param_groups)
+        if not isinstance(stale, list) or not all(isinstance(i, int) and 0 <= i < count for i in stale):
+            raise ValueError(f"Invalid {owner} state_dict: stale_state {stale!r} is not a list of parameter indices")
         buffers = header["buffers"]
         if buffers is not None and self.module is not None:
             live = self._buffers()

@@ -17,7 +17,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.optim import Optimizer
 
 from ._checks import check_count
+from ._tensors import local_tensors
 from ._wrapper import StepOutcome, WrappedOptimizer, WrapperState, check_inner, check_saved_count, wrapped_chain
+from .distributed import any_rank
 from .functional import all_finite
 
 __all__ = ["GradientAccumulation"]
@@ -60,7 +62,7 @@ class GradientAccumulation(WrappedOptimizer):
     optimizer stepped, ``SKIPPED`` when the window was dropped.
     """
 
-    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "losses_finite")
+    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "losses_finite", "no_grad")
     UPDATE = "accumulation window"
 
     def __init__(self, inner: Optimizer, accumulation_steps: int, *, on_nonfinite: str = "raise",
@@ -132,6 +134,7 @@ class GradientAccumulation(WrappedOptimizer):
             self.last_outcome = StepOutcome.ACCUMULATING
             return loss
         try:
+            self._before_inner_step()
             if closure is None:
                 self._end_window()
                 loss = self.inner.step()
@@ -140,6 +143,7 @@ class GradientAccumulation(WrappedOptimizer):
         except _NonFiniteWindow as bad:
             self._skip_window(str(bad))
             return None
+        self._after_inner_step()
         self.micro_step_count = 0
         self.window_count += 1
         self._losses_finite = True
@@ -153,15 +157,17 @@ class GradientAccumulation(WrappedOptimizer):
     def _end_window(self) -> None:
         """The window's mean gradient, checked: raises _NonFiniteWindow for a bad window."""
         grads = [p.grad for p in self._params() if p.grad is not None]
+        local = local_tensors(grads)  # DTensor gradients (FSDP2): each rank's shards, agreed below
         if self.check_finite:
-            if not self._losses_finite:
+            losses_bad, grads_bad = any_rank([not self._losses_finite, not all_finite(local)], grads)
+            if losses_bad:
                 raise _NonFiniteWindow("a non-finite loss")
-            if not all_finite(grads):
+            if grads_bad:
                 raise _NonFiniteWindow("non-finite gradients")
             if self.module is not None and not self._buffers_finite():
                 raise _NonFiniteWindow("non-finite buffers")
-        if grads and self.accumulation_steps > 1:
-            torch._foreach_div_(grads, float(self.accumulation_steps))
+        if local and self.accumulation_steps > 1:
+            torch._foreach_div_(local, float(self.accumulation_steps))
 
     def _skip_window(self, what: str) -> None:
         self.inner.zero_grad(set_to_none=True)
@@ -189,10 +195,14 @@ class GradientAccumulation(WrappedOptimizer):
 
     def _state(self) -> WrapperState:
         # Mid-window, the gradients summed so far are part of the state: resuming needs them.
-        grads = [{"grad": p.grad} if self.micro_step_count and p.grad is not None else {} for p in self._params()]
+        # Between windows zeros stand in, so the keys never change (DCP templates need that).
+        params = self._params()
+        grads = [{"grad": p.grad if self.micro_step_count and p.grad is not None else torch.zeros_like(p)}
+                 for p in params]
+        no_grad = [i for i, p in enumerate(params) if p.grad is None] if self.micro_step_count else []
         return WrapperState(
             header={"accumulation_steps": self.accumulation_steps, "micro_step_count": self.micro_step_count,
-                    "window_count": self.window_count, "losses_finite": self._losses_finite},
+                    "window_count": self.window_count, "losses_finite": self._losses_finite, "no_grad": no_grad},
             per_param=grads,
         )
 
@@ -206,12 +216,12 @@ class GradientAccumulation(WrappedOptimizer):
                              f"accumulation_steps {self.accumulation_steps}")
         if not isinstance(header["losses_finite"], bool):
             raise ValueError(f"Invalid {owner} state_dict: losses_finite {header['losses_finite']!r} is not a bool")
+        if not isinstance(header["no_grad"], list):
+            raise ValueError(f"Invalid {owner} state_dict: no_grad {header['no_grad']!r} is not a list")
         for entry, p in zip(own.per_param, self._params(), strict=True):
             g = entry.get("grad")
             if g is None:
                 continue
-            if not micro:
-                raise ValueError(f"Invalid {owner} state_dict: a grad at a window boundary (micro_step_count 0)")
             if not isinstance(g, Tensor) or g.shape != p.shape:
                 raise ValueError(f"Invalid {owner} state_dict: a grad of shape "
                                  f"{tuple(g.shape) if isinstance(g, Tensor) else type(g).__name__} for a "
@@ -223,8 +233,9 @@ class GradientAccumulation(WrappedOptimizer):
         self.window_count = int(header["window_count"])
         self._losses_finite = header["losses_finite"]
         if self.micro_step_count:  # mid-window: the gradients summed so far
-            for p, entry in zip(self._params(), own.per_param, strict=True):
-                g = entry.get("grad")
+            no_grad = set(header["no_grad"])
+            for i, (p, entry) in enumerate(zip(self._params(), own.per_param, strict=True)):
+                g = None if i in no_grad else entry.get("grad")
                 p.grad = None if g is None else g.to(device=p.device, dtype=p.dtype, copy=True)
 
     def __repr__(self) -> str:

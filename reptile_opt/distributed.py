@@ -13,6 +13,7 @@ meta-iteration instead of DDP's one per inner step: L× fewer, of the same size.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
 import torch
@@ -20,7 +21,7 @@ import torch.distributed as dist
 from torch import Tensor
 from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
 
-__all__ = ["all_reduce_mean", "check_process_group"]
+__all__ = ["all_reduce_mean", "any_rank", "check_process_group"]
 
 
 def check_process_group(process_group: object) -> None:
@@ -32,6 +33,26 @@ def check_process_group(process_group: object) -> None:
             f"Invalid process_group: {process_group!r} (expected a torch.distributed ProcessGroup, "
             "e.g. torch.distributed.group.WORLD once init_process_group has run, or None)"
         )
+
+
+@torch.no_grad()
+def any_rank(flags: Sequence[bool | Tensor], tensors: Sequence[Tensor]) -> list[bool]:
+    """``flags`` OR-ed over every rank of the tensors' DTensor mesh (their values as they are,
+    without communication, when none of the tensors is a DTensor).
+
+    Each rank of a sharded model checks only its own shards, so "a value was not finite" must
+    be agreed before the ranks raise or skip together: one all-reduce of ``len(flags)`` numbers
+    per mesh dimension.
+    """
+    module = sys.modules.get("torch.distributed.tensor")
+    dtensor = None if module is None else next((t for t in tensors if isinstance(t, module.DTensor)), None)
+    if dtensor is None:
+        return [bool(f) for f in flags]
+    mesh, device = dtensor.device_mesh, dtensor.to_local().device
+    agreed = torch.stack([torch.as_tensor(f, dtype=torch.float32, device=device).reshape(()) for f in flags])
+    for dim in range(mesh.ndim):
+        dist.all_reduce(agreed, op=dist.ReduceOp.MAX, group=mesh.get_group(dim))
+    return [bool(v) for v in agreed.tolist()]
 
 
 @torch.no_grad()

@@ -21,15 +21,17 @@ from torch import Tensor, nn
 from torch.optim import SGD, Optimizer
 
 from ._checks import check_bool, check_built_meta_optimizer, check_count, check_meta_optimizer_factory, check_rate
-from ._tensors import drop_non_finite_state
+from ._tensors import local_tensors
 from ._wrapper import (
     StepOutcome,
     WrappedOptimizer,
     WrapperState,
     check_inner,
     check_saved_count,
+    materialize_state,
     wrapped_chain,
 )
+from .distributed import any_rank
 from .functional import all_finite
 
 __all__ = ["FirstOrderMAML"]
@@ -80,7 +82,7 @@ class FirstOrderMAML(WrappedOptimizer):
     """
 
     STATE_KEYS = ("meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count", "steps_in_iteration",
-                  "losses_finite")
+                  "losses_finite", "meta_fresh")
     UPDATE = "meta step"
 
     def __init__(
@@ -108,6 +110,7 @@ class FirstOrderMAML(WrappedOptimizer):
         groups = [{"params": list(group["params"])} for group in inner.param_groups]
         self.meta_optimizer = SGD(groups, lr=meta_lr) if meta_optimizer is None else \
             check_built_meta_optimizer(meta_optimizer(groups), groups)
+        self._meta_fresh = False  # placeholder meta optimizer state (materialize_state), dropped at the meta step
         self.inner_steps = inner_steps
         self.reset_inner_state = reset_inner_state
         self.inner_step_count = 0
@@ -150,7 +153,9 @@ class FirstOrderMAML(WrappedOptimizer):
         if self._steps_in_iteration == 0:
             with torch.no_grad():
                 self._start = [p.detach().clone() for p in self._params()]
+        self._before_inner_step()
         loss = self.inner.step(closure)
+        self._after_inner_step()
         self._note_loss(loss)
         self._steps_in_iteration += 1
         self.inner_step_count += 1
@@ -167,16 +172,19 @@ class FirstOrderMAML(WrappedOptimizer):
         if self._start is None:
             raise RuntimeError("FirstOrderMAML: meta_step() before any inner step of the meta-iteration")
         params = self._params()
-        torch._foreach_copy_(params[:len(self._start)], self._start)
+        torch._foreach_copy_(local_tensors(params[:len(self._start)]), local_tensors(self._start))
         bad = self._non_finite(params) if self.check_finite else None
         self._start = None
         self._steps_in_iteration = 0
         self._losses_finite = True
         if bad is not None:
-            drop_non_finite_state(self.inner)
+            self._drop_poisoned_inner_state()
             self._skip_or_raise(bad, self.meta_step_count, "the parameters are back on θ⁰ and inner optimizer "
-                                                           "state holding non-finite values was dropped")
+                                                           "state holding non-finite values was reset")
             return
+        if self._meta_fresh:  # the placeholder state materialize_state gave it: the first meta step starts afresh
+            self.meta_optimizer.state.clear()
+            self._meta_fresh = False
         self.meta_optimizer.step()
         self.meta_step_count += 1
         if self.reset_inner_state:
@@ -185,21 +193,31 @@ class FirstOrderMAML(WrappedOptimizer):
 
     def _non_finite(self, params: list[Tensor]) -> str | None:
         """What is not finite at the meta step (a closure loss, the meta-gradient, a buffer), or None."""
-        if not self._losses_finite:
+        grads = [p.grad for p in params if p.grad is not None]
+        losses_bad, grads_bad = any_rank([not self._losses_finite, not all_finite(local_tensors(grads))], grads)
+        if losses_bad:
             return "a non-finite loss"
-        if not all_finite([p.grad for p in params if p.grad is not None]):
+        if grads_bad:
             return "a non-finite meta-gradient"
         if self.module is not None and not self._buffers_finite():
             return "non-finite buffers"
         return None
+
+    def _materialize(self) -> None:
+        super()._materialize()
+        if materialize_state(self.meta_optimizer):
+            self._meta_fresh = True
 
     def _state(self) -> WrapperState:
         start = self._start or []
         return WrapperState(
             header={"meta_optimizer_type": type(self.meta_optimizer).__qualname__, "inner_steps": self.inner_steps,
                     "inner_step_count": self.inner_step_count, "meta_step_count": self.meta_step_count,
-                    "steps_in_iteration": self._steps_in_iteration, "losses_finite": self._losses_finite},
-            per_param=[{"start": start[i].clone()} if i < len(start) else {} for i in range(len(self._params()))],
+                    "steps_in_iteration": self._steps_in_iteration, "losses_finite": self._losses_finite,
+                    "meta_fresh": self._meta_fresh},
+            # θ⁰ mid-iteration; between iterations the parameters stand in, so the keys never change
+            per_param=[{"start": (start[i] if i < len(start) else p).detach().clone()}
+                       for i, p in enumerate(self._params())],
             meta=self.meta_optimizer.state_dict(),
         )
 
@@ -210,13 +228,15 @@ class FirstOrderMAML(WrappedOptimizer):
             check_saved_count(header, key, owner)
         steps = check_saved_count(header, "steps_in_iteration", owner)
         start = [entry["start"] for entry in own.per_param if "start" in entry]
-        if bool(start) != (steps > 0) or steps > self.inner_steps:
+        if (steps > 0 and not start) or steps > self.inner_steps:
             raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {steps} into a meta-iteration "
                              f"of {self.inner_steps}, with{'' if start else 'out'} its θ⁰ (start)")
         if not all(isinstance(s, Tensor) for s in start) or \
                 [tuple(s.shape) for s in start] != [tuple(p.shape) for p in self._params()[:len(start)]]:
             raise ValueError(f"Invalid {owner} state_dict: start (θ⁰) does not match the parameters' shapes")
         self._check_meta(own, self.meta_optimizer)
+        if not isinstance(header["meta_fresh"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: meta_fresh {header['meta_fresh']!r} is not a bool")
         if not isinstance(header["losses_finite"], bool):
             raise ValueError(f"Invalid {owner} state_dict: losses_finite {header['losses_finite']!r} is not a bool")
 
@@ -228,9 +248,10 @@ class FirstOrderMAML(WrappedOptimizer):
         self.meta_step_count = int(header["meta_step_count"])
         self._steps_in_iteration = int(header["steps_in_iteration"])
         self._losses_finite = header["losses_finite"]
+        self._meta_fresh = header["meta_fresh"]
         start = [(entry["start"], p) for entry, p in zip(own.per_param, self._params(), strict=True)
                  if "start" in entry]
-        self._start = [s.to(p.device, p.dtype, copy=True) for s, p in start] if start else None
+        self._start = [s.to(p.device, p.dtype, copy=True) for s, p in start] if self._steps_in_iteration else None
 
     def __repr__(self) -> str:
         return (f"FirstOrderMAML(inner={type(self.inner).__name__}, inner_steps={self.inner_steps}, "

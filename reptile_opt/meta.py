@@ -21,6 +21,7 @@ from torch import Tensor
 from torch.optim import SGD, Optimizer
 
 from ._checks import check_bool, check_rate
+from ._tensors import local_tensors
 from .functional import _multi_tensor_reptile_update, _single_tensor_reptile_update, default_foreach
 
 __all__ = ["LerpSGD", "apply_meta_step", "is_plain_sgd"]
@@ -94,18 +95,19 @@ class LerpSGD(Optimizer):
                 loss = closure()
         if self._targets is None:
             raise RuntimeError("LerpSGD.step: no targets to move toward; call step_toward(targets)")
-        for group, target in zip(self.param_groups, self._targets, strict=True):
-            params = group["params"]
-            if any(t is None for t in target):
-                params = [p for p, t in zip(params, target, strict=True) if t is not None]
-                target = [t for t in target if t is not None]
+        for group, given in zip(self.param_groups, self._targets, strict=True):
+            params: list[Tensor] = group["params"]
+            if any(t is None for t in given):
+                params = [p for p, t in zip(params, given, strict=True) if t is not None]
+            target = [t for t in given if t is not None]
             if not params:
                 continue
+            params, target = local_tensors(params), local_tensors(target)  # DTensors: their shards
             foreach = group["foreach"]
             if foreach is None:
                 foreach = default_foreach(params)
             update = _multi_tensor_reptile_update if foreach else _single_tensor_reptile_update
-            update(params, list(target), float(group["lr"]))  # type: ignore[arg-type]
+            update(params, target, float(group["lr"]))
         return loss
 
 

@@ -34,12 +34,12 @@ from ._tensors import (
     Layout,
     common_device_and_dtype,
     copy_,
-    drop_non_finite_state,
     layout,
     local_tensors,
     meta_copy,
     meta_dtype,
     regroup,
+    sharded,
 )
 from ._wrapper import (
     StepOutcome,
@@ -47,9 +47,10 @@ from ._wrapper import (
     WrapperState,
     check_inner,
     check_saved_count,
+    materialize_state,
     wrapped_chain,
 )
-from .distributed import all_reduce_mean, check_process_group
+from .distributed import all_reduce_mean, any_rank, check_process_group
 from .functional import all_finite, default_foreach, found_non_finite_
 from .meta import LerpSGD, apply_meta_step, is_plain_sgd
 
@@ -57,6 +58,11 @@ __all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
 
 MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 MetaStepHook = Callable[["ReptileOptimizer"], None]
+SHARDED_LOCAL_MODE = (
+    "Invalid process_group: local mode over sharded (FSDP2 / DTensor) parameters is not supported: under "
+    "FSDP2 every inner step already reduce-scatters the gradients over the shard group, so there is "
+    "no local exploration to average; use process_group=None (synced mode), or DDP with local mode"
+)
 
 
 class ReptileOptimizer(WrappedOptimizer):
@@ -124,7 +130,7 @@ class ReptileOptimizer(WrappedOptimizer):
     """
 
     STATE_KEYS = ("meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count", "steps_in_iteration",
-                  "losses_finite")
+                  "losses_finite", "meta_fresh")
     UPDATE = "meta step"
 
     def __init__(
@@ -158,6 +164,9 @@ class ReptileOptimizer(WrappedOptimizer):
         check_bool("master_weights", master_weights)
         if process_group is not None:
             check_process_group(process_group)
+        is_sharded = sharded(p for group in inner.param_groups for p in group["params"])
+        if is_sharded and process_group is not None:
+            raise ValueError(SHARDED_LOCAL_MODE)
         super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
                          max_consecutive_skips=max_consecutive_skips, module=module)
 
@@ -177,7 +186,9 @@ class ReptileOptimizer(WrappedOptimizer):
         self.process_group = process_group
         self.master_weights = master_weights
         self.meta_optimizer = meta
+        self._meta_fresh = False  # placeholder meta optimizer state (materialize_state), dropped at the meta step
         self._meta_groups = meta_groups
+        self._sharded = is_sharded  # DTensor parameters (FSDP2): the meta step works on local shards
         # The meta weights' layout, or None until _follow_params next looks (only this class
         # moves them).
         self._meta_layout: Layout | None = None
@@ -229,6 +240,8 @@ class ReptileOptimizer(WrappedOptimizer):
             explored_groups, meta_groups, _, _ = self._split_frozen()
             explored = [p for group in explored_groups for p in group]
             meta_flat = [m for group in meta_groups for m in group]
+            if self._sharded:
+                explored, meta_flat = local_tensors(explored), local_tensors(meta_flat)
             saved = [p.detach().clone(memory_format=torch.preserve_format) for p in explored]
             foreach = self.foreach is not False  # _foreach_copy_ takes mixed devices and dtypes too
             copy_(explored, meta_flat, foreach)
@@ -283,6 +296,10 @@ class ReptileOptimizer(WrappedOptimizer):
         explored = [p for group in explored_groups for p in group]
         meta_flat = [m for group in meta_groups for m in group]
         foreach = self._foreach_for(uniform)
+        if self._sharded:  # FSDP2: the elementwise work runs on each rank's shards, no communication
+            explored_local, meta_local = local_tensors(explored), local_tensors(meta_flat)
+        else:
+            explored_local, meta_local = explored, meta_flat
         targets, target_groups, losses_flag = explored, explored_groups, None
         if self.process_group is not None and explored:
             targets, losses_flag = self._average_over_group(explored)
@@ -294,24 +311,32 @@ class ReptileOptimizer(WrappedOptimizer):
         if self.check_finite:
             # The targets are the explored weights, overwritten below, or fresh buffers: the
             # in-place AMP check may run on them.
-            found = found_non_finite_(targets, uniform=uniform) if targets else None
+            found = found_non_finite_(local_tensors(targets) if self._sharded else targets,
+                                      uniform=uniform) if targets else None
             if losses_flag is None:
                 losses_bad = self._losses_finite is not None and not bool(self._losses_finite)
             else:
                 losses_bad = bool(losses_flag)
+            weights_bad = found is not None and bool(found)
+            if self._sharded:  # each rank saw its shards only: all raise or skip together
+                losses_bad, weights_bad = any_rank([losses_bad, weights_bad], explored)
             if losses_bad:
-                self._non_finite(explored, meta_flat, foreach, "a non-finite loss")
+                self._non_finite(explored_local, meta_local, foreach, "a non-finite loss")
                 return
-            if found is not None and bool(found):
-                self._non_finite(explored, meta_flat, foreach, "non-finite weights")
+            if weights_bad:
+                self._non_finite(explored_local, meta_local, foreach, "non-finite weights")
                 return
             if self.module is not None and not self._buffers_finite():
-                self._non_finite(explored, meta_flat, foreach, "non-finite buffers")
+                self._non_finite(explored_local, meta_local, foreach, "non-finite buffers")
                 return
 
+        if self._meta_fresh:  # the placeholder state materialize_state gave it: the first meta step starts afresh
+            self.meta_optimizer.state.clear()
+            self._meta_fresh = False
         apply_meta_step(self.meta_optimizer, meta_groups, target_groups)
-        copy_(explored, meta_flat, foreach)
-        copy_(frozen_meta, frozen_explored, foreach)
+        copy_(explored_local, meta_local, foreach)
+        if frozen_meta:
+            copy_(local_tensors(frozen_meta), local_tensors(frozen_explored), foreach)
         self._count_meta_step()
         for hook in list(self._meta_step_post_hooks.values()):
             hook(self)
@@ -325,6 +350,7 @@ class ReptileOptimizer(WrappedOptimizer):
     @eager
     def _adopt_new_groups_eagerly(self) -> None:
         self._adopt_new_groups()
+        self._before_inner_step()
 
     @eager
     def _count_inner_step(self, loss_finite: Tensor | None) -> bool:
@@ -332,6 +358,7 @@ class ReptileOptimizer(WrappedOptimizer):
         self.inner_step_count += 1
         self._steps_in_iteration += 1
         self.last_outcome = StepOutcome.ACCUMULATING
+        self._after_inner_step()
         if loss_finite is not None:
             self._losses_finite = loss_finite if self._losses_finite is None else self._losses_finite & loss_finite
         return self._steps_in_iteration >= self.inner_steps
@@ -374,6 +401,10 @@ class ReptileOptimizer(WrappedOptimizer):
 
     def _adopt_group(self, index: int, group: dict[str, Any]) -> None:
         """A new group's meta weights, in a new group of the meta optimizer."""
+        if sharded(group["params"]):
+            if self.process_group is not None:
+                raise ValueError(SHARDED_LOCAL_MODE)
+            self._sharded = True
         weights = meta_copy(group["params"], self.master_weights)
         self._meta_groups.append(weights)
         self._meta_layout = None
@@ -454,12 +485,17 @@ class ReptileOptimizer(WrappedOptimizer):
         """Put the model back on the meta weights, drop poisoned inner state, then skip or raise."""
         copy_(explored, meta, foreach)
         self._end_iteration()
-        drop_non_finite_state(self.inner)
+        self._drop_poisoned_inner_state()
         self._skip_or_raise(what, self.meta_step_count,
                             "the meta weights are untouched, the model was put back on them and inner "
-                            "optimizer state holding non-finite values was dropped")
+                            "optimizer state holding non-finite values was reset")
 
     # --- state_dict ----------------------------------------------------------------------
+
+    def _materialize(self) -> None:
+        super()._materialize()
+        if not isinstance(self.meta_optimizer, LerpSGD) and materialize_state(self.meta_optimizer):
+            self._meta_fresh = True
 
     def _state(self) -> WrapperState:
         self._follow_params()
@@ -468,7 +504,7 @@ class ReptileOptimizer(WrappedOptimizer):
             header={"meta_optimizer_type": type(self.meta_optimizer).__qualname__,
                     "inner_steps": self.inner_steps, "inner_step_count": self.inner_step_count,
                     "meta_step_count": self.meta_step_count, "steps_in_iteration": self._steps_in_iteration,
-                    "losses_finite": flag},
+                    "losses_finite": flag, "meta_fresh": self._meta_fresh},
             per_param=[{"meta_weight": m} for m in self.meta_parameters()],
             meta=self.meta_optimizer.state_dict(),
         )
@@ -488,6 +524,8 @@ class ReptileOptimizer(WrappedOptimizer):
         flag = header["losses_finite"]
         if flag is not None and not isinstance(flag, bool):
             raise ValueError(f"Invalid {owner} state_dict: losses_finite {flag!r} is not a bool")
+        if not isinstance(header["meta_fresh"], bool):
+            raise ValueError(f"Invalid {owner} state_dict: meta_fresh {header['meta_fresh']!r} is not a bool")
         self._check_meta(own, self.meta_optimizer)
         saved = [entry.get("meta_weight") for entry in own.per_param]
         for src, dst in zip(saved, self.meta_parameters(), strict=True):
@@ -510,6 +548,7 @@ class ReptileOptimizer(WrappedOptimizer):
         self._steps_in_iteration = int(header["steps_in_iteration"])
         flag = header["losses_finite"]
         self._losses_finite = None if flag is None else torch.tensor(flag)
+        self._meta_fresh = header["meta_fresh"]
 
     def __repr__(self) -> str:
         return (

@@ -8,8 +8,10 @@ ones do. Everything runs on the CPU with one thread (conftest): the Trainer's ru
 for bit with the plain PyTorch loop over the same batches. Nothing is downloaded.
 """
 
+import ast
 import gc
 import warnings
+from pathlib import Path
 
 import pytest
 import safetensors.torch
@@ -354,3 +356,15 @@ def test_gradient_accumulation_counts_optimizer_steps(tmp_path):
     reference, ref_opt = plain_loop(6, accumulation=2)
     assert same(model.parameters(), reference.parameters())
     assert same(opt.meta_parameters(), ref_opt.meta_parameters())
+
+
+def test_import_reptile_opt_stays_free_of_transformers():
+    """Only reptile_opt/integrations/transformers.py imports transformers."""
+    package = Path(__file__).resolve().parents[1] / "reptile_opt"
+    for path in sorted(package.rglob("*.py")):
+        if path == package / "integrations" / "transformers.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+            assert not any(m.split(".")[0] == "transformers" for m in modules), path

@@ -52,7 +52,8 @@ def test_adam_inner_recovers_after_a_caught_non_finite_error():
     with pytest.raises(NonFiniteError, match="non-finite weights"):
         poisoned_step(model, opt)
     assert same(meta, model.parameters()) and same(meta, opt.meta_parameters())
-    assert len(opt.inner.state) == 0  # every moment was NaN: all dropped
+    # every moment was NaN: made finite now, and dropped at the next inner step (which starts Adam afresh)
+    assert all(torch.isfinite(t).all() for s in opt.inner.state.values() for t in s.values())
     train(model, opt, 4, seed=2)  # training goes on (the NaN moments used to poison it again)
     assert opt.meta_step_count == 3
     assert all(torch.isfinite(p).all() for p in model.parameters())
@@ -66,9 +67,12 @@ def test_only_the_non_finite_inner_state_is_dropped():
     healthy = opt.state[kept]["exp_avg"].clone()
     with pytest.raises(NonFiniteError):
         poisoned_step(model, opt, only=model[0].weight)
-    assert model[0].weight not in opt.state
+    assert torch.isfinite(opt.state[model[0].weight]["exp_avg"]).all()  # made finite, dropped at the next step
     assert kept in opt.state and torch.isfinite(opt.state[kept]["exp_avg"]).all()
     assert not torch.equal(opt.state[kept]["exp_avg"], healthy)  # it took the second step's moment
+    train(model, opt, 1, seed=5)
+    assert opt.state[model[0].weight]["step"] == 1  # started afresh
+    assert opt.state[kept]["step"] == 3
 
 
 def test_skip_policy_skips_counts_and_goes_on():

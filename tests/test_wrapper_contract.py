@@ -172,7 +172,8 @@ def test_a_foreign_or_mismatched_state_dict_is_refused_in_one_line_before_anythi
         assert header(after)["skipped_steps"] == header(before)["skipped_steps"]
         assert repr(after["state"]) == repr(before["state"])
     fresh.load_state_dict(saved)  # its own kind loads
-    assert repr(fresh.state_dict()["state"]) == repr(saved["state"])
+    fresh_model.load_state_dict(model.state_dict())  # (between iterations θ⁰ is the parameters themselves)
+    assert repr(fresh.state_dict()) == repr(saved)
 
 
 def test_the_state_dict_is_laid_out_as_torch_optims():

@@ -59,8 +59,12 @@ class ReptileCallback(TrainerCallback):
       are the meta weights. Silent: it is the documented end of a run;
     * at epoch ends with ``eval_strategy`` or ``save_strategy`` ``"epoch"`` when an epoch is
       not a multiple of ``inner_steps`` optimizer steps (and after such a cut, at step-based
-      evaluations and saves whose meta-iterations it shifted). This changes the schedule of
-      meta steps, so the first one of each ``train()`` call warns.
+      evaluations and saves whose meta-iterations it shifted);
+    * after a step an fp16 GradScaler skipped: it advances ``global_step`` but never reaches
+      ``ReptileOptimizer.step()``, so later boundaries leave the multiples of ``inner_steps``.
+
+    The last two change the schedule of meta steps, so the first such cut of each ``train()``
+    call warns.
 
     A run stopped early by another callback after this one's ``on_step_end`` is closed in
     ``on_train_end`` (unless ``load_best_model_at_end`` has put a checkpoint's weights on the
@@ -74,8 +78,8 @@ class ReptileCallback(TrainerCallback):
 
     def on_train_begin(self, args: TrainingArguments, state: TrainerState, control: TrainerControl,
                        **kwargs: Any) -> None:
-        opt = find_reptile_optimizer(kwargs.get("optimizer"))
-        check_alignment(args, state, opt.inner_steps)
+        opt = _find_reptile_optimizer(kwargs.get("optimizer"))
+        _check_alignment(args, state, opt.inner_steps)
         self.optimizer = opt
         self._warned = False
 
@@ -116,7 +120,7 @@ class ReptileCallback(TrainerCallback):
         )
 
 
-def find_reptile_optimizer(optimizer: object) -> ReptileOptimizer:
+def _find_reptile_optimizer(optimizer: object) -> ReptileOptimizer:
     """The ``ReptileOptimizer`` itself, behind the wrappers that keep it in ``.optimizer``
     (Accelerate's ``AcceleratedOptimizer``, which the Trainer puts around it)."""
     seen = optimizer
@@ -132,7 +136,7 @@ def find_reptile_optimizer(optimizer: object) -> ReptileOptimizer:
     )
 
 
-def check_alignment(args: TrainingArguments, state: TrainerState, inner_steps: int) -> None:
+def _check_alignment(args: TrainingArguments, state: TrainerState, inner_steps: int) -> None:
     """Step-based evaluations and saves fall on meta-iteration boundaries, or a ValueError naming the argument.
 
     Checks the intervals the Trainer will use: ``state``'s, resolved from fractions of
