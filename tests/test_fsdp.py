@@ -98,6 +98,11 @@ def local_bytes(tensors) -> int:
 
 def trajectory_worker(rank, out_dir):
     out = {}
+    net = shard(model())
+    try:  # local mode over sharded parameters: refused when the optimizer is built
+        ReptileOptimizer(torch.optim.SGD(net.parameters(), lr=0.1), 2, process_group=dist.group.WORLD)
+    except ValueError as error:
+        out["local_mode"] = str(error)
     for kind in KINDS:
         for inner_name in INNERS:
             net = shard(model())
@@ -119,6 +124,8 @@ def trajectory_worker(rank, out_dir):
 def test_every_wrapper_over_fsdp2_follows_the_unsharded_trajectory(tmp_path):
     spawn(trajectory_worker, tmp_path)
     ranks = [torch.load(tmp_path / f"trajectory{r}.pt") for r in range(WORLD)]
+    assert all("local mode over sharded (FSDP2 / DTensor) parameters is not supported" in out.get("local_mode", "")
+               for out in ranks)
     worst = 0.0
     for kind in KINDS:
         for inner_name in INNERS:
