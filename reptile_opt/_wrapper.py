@@ -153,17 +153,19 @@ class WrappedOptimizer(Optimizer):
       skips in a row raises. Either way the weights, the inner state and, given ``module=``,
       the module's buffers are put back as they were before the bad update began.
     * **Outcome**: ``last_outcome`` says what the last ``step()`` did (a ``StepOutcome``).
-    * **State**: ``state_dict()`` carries ``"kind"`` and ``"version"``; ``load_state_dict``
-      refuses another kind, another version, other hyperparameters that fix the trajectory
-      (``inner_steps``, ``accumulation_steps``) and another parameter layout, in one line naming
-      the field, before anything changes.
+    * **State**: ``state_dict()`` is laid out as torch.optim's and carries ``"kind"`` and
+      ``"version"`` (see the layout below); ``load_state_dict`` refuses another kind, another
+      version, other hyperparameters that fix the trajectory (``inner_steps``,
+      ``accumulation_steps``) and another parameter layout, in one line naming the field,
+      before anything changes.
 
-    Subclasses implement ``step``, ``_state()`` / ``_check_state(state_dict)`` /
-    ``_load_state(state_dict)`` and, where they keep something per param group,
-    ``_adopt_group(index, group)``.
+    Subclasses implement ``step``, ``_state()`` (a ``WrapperState``), ``_check_state(own)`` and
+    ``_load_state(own)``, call ``_before_inner_step()`` / ``_after_inner_step()`` around the
+    inner optimizer's step and ``_stepped()`` / ``_skip_or_raise(...)`` after their update, and,
+    where they keep something per param group, implement ``_adopt_group(index, group)``.
     """
 
-    STATE_KEYS: ClassVar[tuple[str, ...]] = ()  # the subclass's own state_dict keys
+    STATE_KEYS: ClassVar[tuple[str, ...]] = ()  # the subclass's own keys in the state_dict's header
     UPDATE: ClassVar[str] = "step"  # what the wrapper's update is called in messages
     inner: Optimizer
 
