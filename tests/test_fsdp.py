@@ -142,6 +142,7 @@ def test_every_wrapper_over_fsdp2_follows_the_unsharded_trajectory(tmp_path):
                     assert entry["meta_dtensors"] and entry["placements"]
                     # each rank holds its shard of the meta weights: about 1/WORLD of them
                     assert entry["meta_bytes"] < 0.6 * unsharded_bytes
+    print(f"largest difference from the unsharded run: {worst:.1e}")
     assert worst <= 1e-6, worst
 
 
