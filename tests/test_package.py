@@ -31,15 +31,14 @@ def dist(tmp_path_factory) -> Path:
 
 @pytest.mark.slow
 def test_the_wheel_and_sdist_pass_twine_check_and_hold_what_they_need(dist):
-    files = sorted(dist.iterdir())
-    assert [f.suffix for f in files] == [".gz", ".whl"]
-    done = subprocess.run([sys.executable, "-m", "twine", "check", "--strict", *map(str, files)],
+    [sdist_file], [wheel_file] = dist.glob("*.tar.gz"), dist.glob("*.whl")
+    done = subprocess.run([sys.executable, "-m", "twine", "check", "--strict", str(sdist_file), str(wheel_file)],
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
-    wheel = zipfile.ZipFile(files[1]).namelist()
+    wheel = zipfile.ZipFile(wheel_file).namelist()
     assert "reptile_opt/py.typed" in wheel and any(n.endswith("licenses/LICENSE") for n in wheel)
     assert "depth_recipes/cli.py" in wheel and not any(n.startswith("tests/") for n in wheel)
-    sdist = tarfile.open(files[0]).getnames()
+    sdist = tarfile.open(sdist_file).getnames()
     for member in ("LICENSE", "CITATION.cff", "tests/test_package.py", "docs/index.md", "examples/grids",
                    "reptile_opt/py.typed"):
         assert any(n.split("/", 1)[1].startswith(member) for n in sdist if "/" in n), member
