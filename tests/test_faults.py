@@ -301,3 +301,27 @@ def test_export_pointcloud_into_a_missing_folder(finished, tmp_path, capsys):
     out = tmp_path / "missing" / "cloud.ply"
     assert main(["export-pointcloud", str(finished[0].path), "--data", "synthetic/va", "--out", str(out)]) == 0
     assert out.is_file() and "points to" in capsys.readouterr().out
+
+
+def test_a_results_file_edited_to_hold_nan_is_refused_on_rerun(finished, tmp_path, capsys):
+    """results.json is read back as its writer wrote it: a NaN (which write_results never writes)
+    or a metric that is not a number is refused, naming the file and the field, instead of being
+    returned as the run's results (it used to come back as 'AbsRel nan', exit 0)."""
+    folder, _, _ = finished
+    edited = copy(folder, tmp_path / "edited")
+    results = json.loads(edited.results.read_text())
+    test = next(iter(results))
+    edited.results.write_text(edited.results.read_text().replace(json.dumps(results[test]["abs_rel"]), "NaN", 1))
+    with pytest.raises(DamagedFileError, match="results.json holds NaN, which write_results never writes"):
+        edited.read_results()
+    # Rerun: the final checkpoint is there, so the run's results are written again from it (not lost).
+    assert edited.checkpoint.is_file()
+    assert main(["run", "supervised", "--out", str(edited.path), *ARGS]) == 0
+    assert "results.json holds NaN" in capsys.readouterr().err
+    assert edited.read_results() == results
+    edited.results.write_text(json.dumps({test: {**results[test], "abs_rel": [0.3]}}))
+    with pytest.raises(DamagedFileError, match=f"results.json: {test}.abs_rel is \\[0.3\\], not a finite number"):
+        edited.read_results()
+    edited.results.write_text(json.dumps({test: results[test]}).replace(json.dumps(results[test]["mae"]), "1e999"))
+    with pytest.raises(DamagedFileError, match=f"{test}.mae is inf"):  # a number too large for a float
+        edited.read_results()

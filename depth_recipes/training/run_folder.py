@@ -306,12 +306,26 @@ class RunFolder:
         atomic_write_text(self.results, json.dumps(_finite(results), indent=2, allow_nan=False))
 
     def read_results(self) -> dict[str, dict[str, float]]:
+        """results.json as ``write_results`` writes it: test set → metric → a finite number (null,
+        or a string such as the protocol's name), else DamagedFileError naming the file and the field."""
+
+        def refuse(constant: str) -> None:  # write_results never writes NaN or Infinity
+            raise DamagedFileError(f"{self.results} holds {constant}, which write_results never writes: it was "
+                                   "edited or damaged")
+
         try:
-            results = json.loads(self.results.read_text())
+            results = json.loads(self.results.read_text(), parse_constant=refuse)
         except (OSError, json.JSONDecodeError) as error:
             raise DamagedFileError(f"{self.results} cannot be read ({error}): it is damaged") from None
         if not isinstance(results, dict):
             raise DamagedFileError(f"{self.results} does not hold a mapping of test sets to metrics")
+        for test, metrics in results.items():
+            if not isinstance(metrics, dict):
+                raise DamagedFileError(f"{self.results}: {test} does not hold a mapping of metrics")
+            for name, value in metrics.items():
+                number = isinstance(value, (int, float)) and not isinstance(value, bool)
+                if not (value is None or isinstance(value, str) or (number and math.isfinite(value))):
+                    raise DamagedFileError(f"{self.results}: {test}.{name} is {value!r}, not a finite number")
         return results
 
     def verify_finished(self, config: RecipeConfig) -> None:
