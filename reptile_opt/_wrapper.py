@@ -448,8 +448,7 @@ class WrappedOptimizer(Optimizer):
         check_saved_optimizer(inner, self.inner, "param_groups", owner)
         for key in ("skipped_steps", "consecutive_skips"):
             check_saved_count(header, key, owner)
-        if not isinstance(header["inner_fresh"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: inner_fresh {header['inner_fresh']!r} is not a bool")
+        self._check_flag(header, "inner_fresh")
         stale, count = header["stale_state"], sum(len(g["params"]) for g in self.inner.param_groups)
         if not isinstance(stale, list) or not all(isinstance(i, int) and 0 <= i < count for i in stale):
             raise ValueError(f"Invalid {owner} state_dict: stale_state {stale!r} is not a list of parameter indices")
@@ -459,6 +458,12 @@ class WrappedOptimizer(Optimizer):
             if not isinstance(buffers, list) or len(buffers) != len(live) or not all(
                     isinstance(s, Tensor) and s.shape == b.shape for s, b in zip(buffers, live, strict=True)):
                 raise ValueError(f"Invalid {owner} state_dict: buffers do not match the module's buffers")
+
+    def _check_flag(self, header: dict[str, Any], key: str, *, optional: bool = False) -> None:
+        """``header[key]`` is a bool (or None, where ``optional``), else a ValueError naming it."""
+        value = header[key]
+        if not isinstance(value, bool) and not (optional and value is None):
+            raise ValueError(f"Invalid {type(self).__name__} state_dict: {key} {value!r} is not a bool")
 
     def _check_equal(self, header: dict[str, Any], key: str, live: int) -> None:
         """A saved hyperparameter that fixes the trajectory must be the live one."""

@@ -214,8 +214,7 @@ class GradientAccumulation(WrappedOptimizer):
         if micro >= self.accumulation_steps:
             raise ValueError(f"Invalid {owner} state_dict: micro_step_count {micro} must be below "
                              f"accumulation_steps {self.accumulation_steps}")
-        if not isinstance(header["losses_finite"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: losses_finite {header['losses_finite']!r} is not a bool")
+        self._check_flag(header, "losses_finite")
         if not isinstance(header["no_grad"], list):
             raise ValueError(f"Invalid {owner} state_dict: no_grad {header['no_grad']!r} is not a list")
         for entry, p in zip(own.per_param, self._params(), strict=True):

@@ -235,10 +235,8 @@ class FirstOrderMAML(WrappedOptimizer):
                 [tuple(s.shape) for s in start] != [tuple(p.shape) for p in self._params()[:len(start)]]:
             raise ValueError(f"Invalid {owner} state_dict: start (θ⁰) does not match the parameters' shapes")
         self._check_meta(own, self.meta_optimizer)
-        if not isinstance(header["meta_fresh"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: meta_fresh {header['meta_fresh']!r} is not a bool")
-        if not isinstance(header["losses_finite"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: losses_finite {header['losses_finite']!r} is not a bool")
+        self._check_flag(header, "meta_fresh")
+        self._check_flag(header, "losses_finite")
 
     def _load_state(self, own: WrapperState) -> None:
         assert own.meta is not None  # _check_state refused a state without it

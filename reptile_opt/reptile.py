@@ -521,11 +521,8 @@ class ReptileOptimizer(WrappedOptimizer):
         if counts["steps_in_iteration"] > counts["inner_step_count"]:
             raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
                              f"exceeds inner_step_count {counts['inner_step_count']}")
-        flag = header["losses_finite"]
-        if flag is not None and not isinstance(flag, bool):
-            raise ValueError(f"Invalid {owner} state_dict: losses_finite {flag!r} is not a bool")
-        if not isinstance(header["meta_fresh"], bool):
-            raise ValueError(f"Invalid {owner} state_dict: meta_fresh {header['meta_fresh']!r} is not a bool")
+        self._check_flag(header, "losses_finite", optional=True)
+        self._check_flag(header, "meta_fresh")
         self._check_meta(own, self.meta_optimizer)
         saved = [entry.get("meta_weight") for entry in own.per_param]
         for src, dst in zip(saved, self.meta_parameters(), strict=True):

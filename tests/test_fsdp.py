@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 
-import pytest
 import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
@@ -25,8 +24,6 @@ from torch.distributed.checkpoint.state_dict import (
 from reptile_opt import FirstOrderMAML, GradientAccumulation, ReptileOptimizer
 
 from .test_distributed import WORLD, spawn
-
-pytestmark = pytest.mark.skipif(not dist.is_available(), reason="needs torch.distributed")
 
 STEPS, BATCH = 6, 3
 KINDS = ("reptile", "accumulation", "fomaml")
