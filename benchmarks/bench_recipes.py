@@ -40,7 +40,7 @@ import torch
 from depth_recipes.losses import DepthLoss
 from depth_recipes.models import DepthNet
 from depth_recipes.recipes import create_recipe
-from depth_recipes.train import Trainer, build_model, collate, create_train_dataset, seed_everything
+from depth_recipes.training import Trainer, build_model, collate, create_train_dataset, seed_everything
 from reptile_opt import ReptileOptimizer, functional
 
 BATCH = 8

@@ -1,10 +1,10 @@
-"""The trainer's own overhead: ``Recipe.run`` against a bare PyTorch loop over the same work.
+"""The trainer's own overhead: ``run_recipe`` against a bare PyTorch loop over the same work.
 
-* **Supervised stage.** ``create_recipe("supervised", ...).run(out)`` against a bare loop: the
+* **Supervised stage.** ``run_recipe(create_recipe("supervised", ...), out)`` against a bare loop: the
   same DepthNet (same seed, same init), the same synthetic dataset and batch order (the
   permutation of each epoch drawn from (seed, stage, epoch), as run folders promise), the
   same loss, ``torch.optim.AdamW`` with the recipe's lr and weight decay (fused where the trainer fuses it).
-* **Meta stage.** ``create_recipe("meta_only", ...).run(out)`` against a bare
+* **Meta stage.** ``run_recipe(create_recipe("meta_only", ...), out)`` against a bare
   ``ReptileOptimizer(SGD(α), L, β)`` + ``FineGrainedTasks`` loop over the same data.
 * **Checkpoints.** The same run with ``checkpoint_every=4`` (a checkpoint every 4 optimizer
   steps) against the default; the difference per checkpoint, and what it makes at the default
@@ -49,6 +49,7 @@ from torch.utils.data import DataLoader, Subset
 from depth_recipes.data import create_dataset
 from depth_recipes.losses import DepthLoss
 from depth_recipes.models import DepthNet
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training.stages import fused_if_supported
 from reptile_opt import FineGrainedTasks, ReptileOptimizer
@@ -103,7 +104,7 @@ def recipe_for(args, stage: str, **extra):
 def trainer_run(args, stage: str, out: Path, **extra) -> StepStamps:
     recipe = recipe_for(args, stage, **extra)
     with StepStamps("ReptileOptimizer" if stage == "meta" else "AdamW") as stamps:
-        recipe.run(out, progress=False)
+        run_recipe(recipe, out, progress=False)
     expected = args.steps
     if len(stamps.cpu) != expected:
         raise AssertionError(f"{stage}: {len(stamps.cpu)} optimizer steps stamped, expected {expected}")

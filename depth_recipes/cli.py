@@ -21,10 +21,11 @@ from .ablate import collect, load_grid, run_grid
 from .data.io import DatasetFileError
 from .demo import DemoError, run_demo
 from .geometry import backproject, write_ply
+from .pipeline import run_recipe
 from .protocols import evaluate_all, predict
 from .recipes import create_recipe, list_recipes, recipe_description
 from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
-from .report import metrics_table
+from .reporting import metrics_table
 from .standin import StandinError, add_pretrain_encoder_parser, run_pretrain_encoder
 from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights, shutdown_distributed
 from .training.run_folder import WeightsFileError
@@ -155,7 +156,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         if folder.finished and folder.holds(recipe.config):
             print(f"{args.out} is finished: nothing to train; results in {folder.results}")
         try:
-            results = recipe.run(args.out)
+            results = run_recipe(recipe, args.out)
         except KeyboardInterrupt:
             print(f"depth-recipes run: interrupted; the same command resumes {args.out} from its last checkpoint",
                   file=sys.stderr)

@@ -23,12 +23,12 @@ from pathlib import Path
 
 from .ablate import Grid, ablation_table, finished_results, parse_grid, run_grid
 from .ablate.collect import cell_folder
-from .ablate.report import depth_panels
+from .ablate.grid_report import depth_panels
 from .files import atomic_write_text
 from .gates import constant_scores
 from .protocols import protocol_for
 from .recipes import Recipe
-from .report import loss_curves_figure, write_html_report
+from .reporting import loss_curves_figure, write_html_report
 from .training import create_test_dataset
 
 __all__ = ["DEMO_OVERRIDES", "DemoError", "demo_grid", "demo_recipes", "run_demo"]

@@ -18,7 +18,7 @@ import csv
 import sys
 
 from depth_recipes.ablate import compare_methods
-from depth_recipes.report import format_values
+from depth_recipes.reporting import format_values
 
 
 def scores(spec: str, metric: str) -> dict[tuple[str, str, str], dict[int, float]]:

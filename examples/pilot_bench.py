@@ -23,6 +23,7 @@ import sys
 import torch
 
 from depth_recipes.gates import check_gates
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
 
 PILOT = ["model.encoder=resnet18", "data.train=synthetic/hm3d", "data.size=[48,48]", "data.train_limit=2048",
@@ -41,7 +42,7 @@ def main(argv: list[str]) -> None:
     out, recipe, overrides = argv[0], argv[1], argv[2:]
     torch.set_num_threads(1)
     run = create_recipe(recipe, overrides=(BENCH_ON_VAL if bench else PILOT) + overrides)
-    results = run.run(out)
+    results = run_recipe(run, out)
     for gate in check_gates(run.config, results):
         print(gate)
     print(json.dumps({g.test: round(g.ratio, 3) for g in check_gates(run.config, results)}))

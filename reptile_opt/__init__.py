@@ -4,7 +4,7 @@ from ._wrapper import StepOutcome
 from .accumulation import GradientAccumulation
 from .errors import NonFiniteError
 from .fomaml import FirstOrderMAML
-from .meta import LerpSGD
+from .lerp_sgd import LerpSGD
 from .reptile import ReptileOptimizer
 from .tasks import FineGrainedTasks
 

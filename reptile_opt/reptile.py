@@ -52,7 +52,7 @@ from ._wrapper import (
 )
 from .distributed import all_reduce_mean, any_rank, check_process_group
 from .functional import all_finite, default_foreach, found_non_finite_
-from .meta import LerpSGD, apply_meta_step, is_plain_sgd
+from .lerp_sgd import LerpSGD, apply_meta_step, is_plain_sgd
 
 __all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
 

@@ -19,6 +19,7 @@ torch.set_num_threads(1)
 def tiny_run(tmp_path_factory):
     """``tiny_run(recipe, **overrides)``: the folder of that tiny run (tests/tiny.py), trained once
     per session and shared: a test may read it, never change it (``tiny_run_copy`` for that)."""
+    from depth_recipes.pipeline import run_recipe
     from depth_recipes.recipes import create_recipe
 
     from .tiny import TINY
@@ -29,7 +30,7 @@ def tiny_run(tmp_path_factory):
         key = (recipe, json.dumps(overrides, sort_keys=True))
         if key not in folders:
             folder = tmp_path_factory.mktemp(recipe) / "run"
-            create_recipe(recipe, overrides={**TINY, **overrides}).run(folder, progress=False)
+            run_recipe(create_recipe(recipe, overrides={**TINY, **overrides}), folder, progress=False)
             folders[key] = folder
         return folders[key]
 

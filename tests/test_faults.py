@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from depth_recipes.cli import main
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.protocols import NonFinitePredictionError, evaluate, protocol_for
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training import RunFolder, build_model, create_test_dataset
@@ -28,7 +29,7 @@ ARGS = [f"{k}={json.dumps(v)}" for k, v in SMALL.items()]
 
 
 def run(out, **overrides):
-    return create_recipe("supervised", overrides={**SMALL, **overrides}).run(out, progress=False)
+    return run_recipe(create_recipe("supervised", overrides={**SMALL, **overrides}), out, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +115,7 @@ def test_identity_travels_with_the_weights_and_the_checkpoint(finished, tmp_path
     with pytest.raises(RunFolderError, match="checkpoint.pt; train.lr"):
         run(only_checkpoint.path, **other)
     with pytest.raises(RunFolderError, match="holds a run of recipe 'supervised' \\(checkpoint.pt\\)"):
-        create_recipe("pretrain", overrides=SMALL).run(only_checkpoint.path, progress=False)
+        run_recipe(create_recipe("pretrain", overrides=SMALL), only_checkpoint.path, progress=False)
     assert run(no_config.path) == folder.read_results()  # the same config: its own results
 
 

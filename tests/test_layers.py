@@ -13,12 +13,9 @@ LAYERS = [
     ("recipes", ["recipes"]),
     ("training", ["training"]),
     ("evaluation", ["protocols"]),
-    ("users", ["report", "ablate", "demo", "train", "nerf", "gates"]),
+    ("users", ["pipeline", "reporting", "ablate", "demo", "nerf", "gates"]),
     ("cli", ["cli", "__main__"]),
 ]
-# The one call upward: ``Recipe.run`` trains the recipe (``depth_recipes.train`` on top of both
-# layers below); it is imported when a recipe is run, so listing and showing recipes never load it.
-ALLOWED = {("recipes", "train")}
 
 
 # The parts below every layer: they import none of the layers.
@@ -62,8 +59,7 @@ def test_no_module_imports_a_layer_above_its_own():
             if own is None and other is not None:
                 upward.append((source, target))
             elif own is not None and other is not None and order.index(other) > order.index(own):
-                if (own, target.split(".")[1]) not in ALLOWED:
-                    upward.append((source, target))
+                upward.append((source, target))
     assert upward == []
 
 
@@ -86,3 +82,37 @@ def test_the_layers_are_found():
     assert "depth_recipes.recipes.config" in imports(ROOT / "training" / "trainer.py")
     cli = {layer_of(m) for m in imports(ROOT / "cli.py")}
     assert {"recipes", "training", "evaluation", "users"} <= cli
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Module → the depth_recipes modules it imports (a name imported from a module counts as
+    that module)."""
+    modules = {module_name(p): p for p in ROOT.rglob("*.py")}
+
+    def owner(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    return {m: {o for t in imports(p) if (o := owner(t)) is not None and o != m} for m, p in modules.items()}
+
+
+def test_no_import_cycle():
+    graph, seen, path = _module_graph(), set(), []
+    cycles = []
+
+    def visit(module: str) -> None:
+        if module in path:
+            cycles.append(path[path.index(module):] + [module])
+            return
+        if module in seen:
+            return
+        seen.add(module)
+        path.append(module)
+        for target in sorted(graph[module]):
+            visit(target)
+        path.pop()
+
+    for module in sorted(graph):
+        visit(module)
+    assert cycles == []

@@ -207,7 +207,7 @@ def test_a_run_folder_depth_model_supervises(tmp_path, tiny_scene):
     from safetensors.torch import save_file
 
     from depth_recipes.recipes import create_recipe
-    from depth_recipes.train import build_model
+    from depth_recipes.training import build_model
 
     recipe = create_recipe("supervised", overrides={"model.encoder": "resnet18", "data.size": [16, 16]})
     run = tmp_path / "dsl"

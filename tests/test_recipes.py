@@ -17,10 +17,10 @@ import torch
 from safetensors.torch import load_file
 
 from depth_recipes import DepthNet
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import ConfigError, Stage, compute_matched_overrides, create_recipe, list_recipes
 from depth_recipes.recipes.config import MetaConfig, StageConfig, config_to_yaml, load_config
-from depth_recipes.train import RunFolder
-from depth_recipes.training import ReptileStage, SupervisedStage, stage_runner
+from depth_recipes.training import ReptileStage, RunFolder, SupervisedStage, stage_runner
 
 from .tiny import TINY
 
@@ -34,7 +34,7 @@ MULTI_STAGE = ["meta_init", "pretrain", "grad_accum", "maml"]  # grad_accum: set
 
 
 def run(name, out, **overrides):
-    return create_recipe(name, overrides={**TINY, **overrides}).run(out, progress=False)
+    return run_recipe(create_recipe(name, overrides={**TINY, **overrides}), out, progress=False)
 
 
 def same_weights(a: Path, b: Path) -> bool:
@@ -52,7 +52,7 @@ def test_registry_lists_the_papers_recipes():
                                   for n in RECIPES])
 def test_recipe_end_to_end(tiny_run, name):
     folder = RunFolder(tiny_run(name))
-    results = create_recipe(name, overrides=TINY).run(folder.path, progress=False)  # finished: read back
+    results = run_recipe(create_recipe(name, overrides=TINY), folder.path, progress=False)  # finished: read back
     assert folder.finished
     assert load_config(folder.config).recipe == name
     rows = folder.read_metrics()
@@ -164,7 +164,7 @@ def test_grad_accum_setting_2_accumulates_inside_dsl(tmp_path):
     recipe = create_recipe("grad_accum", overrides={**TINY, "grad_accum.setting": 2})
     (stage,) = recipe.stages()
     assert (stage.name, stage.settings.accumulation_steps, stage.settings.lr) == ("supervised", 2, 6e-4)
-    recipe.run(tmp_path, progress=False)
+    run_recipe(recipe, tmp_path, progress=False)
     rows = RunFolder(tmp_path).read_metrics()
     assert [r["step"] for r in rows] == [2, 4]  # 2 train rooms × 8 views: 4 batches of 4, 2 per update
 
@@ -211,7 +211,7 @@ def test_authors_preset(tmp_path):
     assert (config.meta.mode, config.meta.meta_lr, config.meta.inner_lr) == ("fresh", 0.1, 1e-3)
     assert config.meta.discard_bn_stats and config.loss.smoothness_weight == 0.001
     assert (config.train.optimizer, config.train.schedule, config.train.min_lr) == ("adam", "cosine", 1e-6)
-    recipe.run(tmp_path, progress=False)
+    run_recipe(recipe, tmp_path, progress=False)
     # BatchNorm statistics of the inner trajectories are discarded: the init's remain.
     net = DepthNet("test_resnet")
     trained = load_file(tmp_path / "model.safetensors")
@@ -283,9 +283,10 @@ def test_config_round_trips_through_yaml_and_files(tmp_path):
 
 KILL_SCRIPT = """
 import sys
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
 overrides = {tiny!r}
-create_recipe("meta_init", overrides=overrides).run(sys.argv[1], progress=False)
+run_recipe(create_recipe("meta_init", overrides=overrides), sys.argv[1], progress=False)
 """
 
 
@@ -310,7 +311,7 @@ def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
                  "data.options": {**TINY["data.options"],
                                   "synthetic/replica": {"environments": 3, "views_per_environment": 16}}}
     reference = tmp_path / "reference"
-    create_recipe("meta_init", overrides=overrides).run(reference, progress=False)
+    run_recipe(create_recipe("meta_init", overrides=overrides), reference, progress=False)
 
     script = tmp_path / "run.py"
     script.write_text(KILL_SCRIPT.format(tiny=overrides))
@@ -332,6 +333,7 @@ def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
 
 KILL_AT_BOUNDARY = """
 import os, signal, sys
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training import RunFolder
 
@@ -346,7 +348,7 @@ def save_then_die(self, state):  # SIGKILL right after the checkpoint that start
 
 
 RunFolder.save_checkpoint = save_then_die
-create_recipe({name!r}, overrides={overrides!r}).run(sys.argv[1], progress=False)
+run_recipe(create_recipe({name!r}, overrides={overrides!r}), sys.argv[1], progress=False)
 """
 
 
@@ -433,6 +435,7 @@ POISON_SCRIPT = """
 import os, signal, sys
 sys.path.insert(0, {root!r})
 import depth_recipes.training.trainer as trainer
+from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training import RunFolder
 from tests.test_recipes import PoisonedTrainData
@@ -450,7 +453,7 @@ def save_then_die(self, state):  # SIGKILL right after the checkpoint that follo
 
 
 RunFolder.save_checkpoint = save_then_die
-create_recipe({name!r}, overrides={overrides!r}).run(sys.argv[1], progress=False)
+run_recipe(create_recipe({name!r}, overrides={overrides!r}), sys.argv[1], progress=False)
 """
 
 
@@ -476,7 +479,7 @@ def test_a_kill_right_after_a_skipped_update_resumes_bit_identical(tmp_path, mon
     torch.set_num_threads(1)  # as the killed process: the same kernels, the same rounding
     try:
         for out in (killed, reference):  # the resume, then the uninterrupted run
-            create_recipe(name, overrides=overrides).run(out, progress=False)
+            run_recipe(create_recipe(name, overrides=overrides), out, progress=False)
     finally:
         torch.set_num_threads(threads)
 
@@ -485,3 +488,15 @@ def test_a_kill_right_after_a_skipped_update_resumes_bit_identical(tmp_path, mon
     assert same_weights(reference, killed)
     assert RunFolder(killed).read_metrics() == rows
     assert RunFolder(killed).read_results() == RunFolder(reference).read_results()
+
+
+def test_every_stage_kind_has_one_runner_and_its_section():
+    from depth_recipes.recipes.stage import STAGE_KINDS
+    from depth_recipes.training.stages import STAGE_RUNNERS
+
+    assert set(STAGE_RUNNERS) == set(STAGE_KINDS)
+    assert all(runner.kind == kind for kind, runner in STAGE_RUNNERS.items())
+    sections = {name: [s.section for s in create_recipe(name).stages()] for name in list_recipes()}
+    assert sections["pretrain"] == ["pretrain", "train"]
+    assert sections["meta_init"] == ["meta", "train"] and sections["maml"] == ["meta", "train"]
+    assert sections["grad_accum"] == ["train", "train"]  # setting 1's first stage trains on train's settings

@@ -15,7 +15,7 @@ import torch.distributed as dist
 from safetensors.torch import load_file
 
 from depth_recipes import cli
-from depth_recipes.train import RunFolder
+from depth_recipes.training import RunFolder
 
 from .test_cli import TINY_ARGS
 

@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from depth_recipes.report import (
+from depth_recipes.reporting import (
     comparison_table,
     depth_panels_figure,
     loss_curves_figure,

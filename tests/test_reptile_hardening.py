@@ -468,8 +468,8 @@ def test_deepcopy_and_pickle_give_working_optimizers():
 @pytest.mark.parametrize("foreach, fused_calls", [(None, 1), (True, 1), (False, 0)])
 def test_foreach_none_chooses_per_device_like_torch_optim(monkeypatch, foreach, fused_calls):
     calls = []
-    real = reptile_opt.meta._multi_tensor_reptile_update
-    monkeypatch.setattr(reptile_opt.meta, "_multi_tensor_reptile_update",
+    real = reptile_opt.lerp_sgd._multi_tensor_reptile_update
+    monkeypatch.setattr(reptile_opt.lerp_sgd, "_multi_tensor_reptile_update",
                         lambda *a: calls.append(1) or real(*a))
     model = small_model()
     opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 1, 0.5, foreach=foreach)

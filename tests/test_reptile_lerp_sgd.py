@@ -131,6 +131,6 @@ def test_no_private_optimizer_machinery_is_copied():
 
 
 def test_import_does_not_import_dynamo():
-    code = ("import sys, reptile_opt, reptile_opt.func, reptile_opt.functional, reptile_opt.meta; "
+    code = ("import sys, reptile_opt, reptile_opt.func, reptile_opt.functional, reptile_opt.lerp_sgd; "
             "assert 'torch._dynamo' not in sys.modules, 'imported torch._dynamo'")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -21,7 +21,7 @@ into ``results.csv``, ``tables.md`` and ``report.html``.
 
 from .backends import CellOutcome, LocalBackend, RayBackend, cell_command, run_cell_process
 from .collect import METRIC_COLUMNS, RESULT_COLUMNS, finished_results, write_results_csv
-from .report import write_report
+from .grid_report import write_report
 from .runner import MAX_EXIT_STATUS, AblationResult, collect, run_grid
 from .schema import Cell, CellSpec, CompareSpec, Grid, GridError, GridSpec, Method, MethodSpec, load_grid, parse_grid
 from .tables import ablation_table, compare_methods, grid_tables, write_tables

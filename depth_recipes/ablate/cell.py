@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from ..pipeline import run_recipe
 from ..recipes import create_recipe
 from .backends import PARENT_PID_VARIABLE
 
@@ -50,7 +51,7 @@ def main(argv: Sequence[str]) -> int:
         recipe = create_recipe(spec["recipe"], overrides=spec["overrides"])
         print(f"cell {folder.name}: {recipe!r}", flush=True)
         start = time.monotonic()
-        results = recipe.run(folder, progress=False)
+        results = run_recipe(recipe, folder, progress=False)
         print(f"finished in {time.monotonic() - start:.1f} s: "
               + json.dumps({k: round(v["abs_rel"], 4) for k, v in results.items()}), flush=True)
     return 0

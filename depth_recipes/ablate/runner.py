@@ -14,7 +14,7 @@ import yaml
 from ..recipes.config import ConfigError
 from .backends import CellCommand, CellOutcome, LocalBackend, RayBackend, cell_command
 from .collect import cell_finished, cell_folder, holds_cell, write_results_csv
-from .report import write_report
+from .grid_report import write_report
 from .schema import Grid
 from .status import write_grid_copy, write_status
 from .tables import write_tables

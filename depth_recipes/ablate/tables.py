@@ -11,7 +11,7 @@ from pathlib import Path
 
 from ..files import atomic_write_text
 from ..gates import GATES, constant_scores
-from ..report import ERROR_VARIANCE, TABLE_METRICS, Table, format_values
+from ..reporting import ERROR_VARIANCE, TABLE_METRICS, Table, format_values
 from ..stats import PairedComparison, holm, paired_comparison
 from .collect import cell_folder, finished_results
 from .schema import Cell, Grid

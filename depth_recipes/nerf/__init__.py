@@ -8,11 +8,11 @@ views; see docs/nerf.md.
 from .encoding import HashEncoding, spherical_harmonics
 from .experiment import run_nerf
 from .field import RadianceField
+from .field_training import NerfSettings, evaluate_field, render_views, scene_rays, train_field
 from .rays import box_bounds, camera_rays, importance_samples, stratified_samples
 from .render import composite, render_rays, render_weights
 from .summary import load_results, paired_difference
 from .supervision import DepthSource, depth_targets, parse_depth_sources, true_distance
-from .train import NerfSettings, evaluate_field, render_views, scene_rays, train_field
 from .views import SceneViews, load_views, parse_scene
 
 __all__ = ["HashEncoding", "spherical_harmonics", "RadianceField", "camera_rays", "box_bounds", "stratified_samples",

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..recipes.config import ConfigError
-from .train import NerfSettings
+from .field_training import NerfSettings
 
 __all__ = ["add_arguments", "run_command"]
 

@@ -16,9 +16,9 @@ import torch
 
 from ..files import atomic_write, atomic_write_text
 from ..recipes.config import ConfigError
-from .report import write_report
+from .field_training import NerfSettings, evaluate_field, render_views, scene_rays, train_field
 from .supervision import DepthSource, depth_targets, parse_depth_sources, true_distance
-from .train import NerfSettings, evaluate_field, render_views, scene_rays, train_field
+from .variant_report import write_report
 from .views import load_views
 
 __all__ = ["run_nerf"]
@@ -45,7 +45,7 @@ def _describe(source: DepthSource) -> str:
 def run_nerf(out: str | Path, settings: NerfSettings, depth: list[str], *, device: str | torch.device = "auto",
              progress: bool | None = None, log=print) -> dict[str, dict]:
     """Train and test one NeRF per depth source on ``settings.scene``; the folder's results."""
-    from ..train import resolve_device
+    from ..training import resolve_device
 
     sources = parse_depth_sources(list(depth))
     device = device if isinstance(device, torch.device) else resolve_device(device)

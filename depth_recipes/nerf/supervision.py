@@ -75,7 +75,7 @@ def predict_depth(run: Path, images: Tensor, device: torch.device) -> tuple[Tens
     import torch.nn.functional as F
 
     from ..recipes.config import load_config
-    from ..train import build_model, load_weights, run_weights
+    from ..training import build_model, load_weights, run_weights
 
     config = load_config(run / "config.yaml")
     model = load_weights(build_model(config), run_weights(run)).to(device).eval()

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from . import register_recipe
 from .config import RecipeConfig
+from .registry import register_recipe
 from .stage import Stage
 
 
 @register_recipe("pretrain", "simple pretraining (5 epochs, AdamW (lr, wd) = (1e-3, 0.1)), then DSL")
 def pretrain(config: RecipeConfig) -> list[Stage]:
-    return [Stage("pretrain", "supervised", config.pretrain.epochs, config.pretrain),
+    return [Stage("pretrain", "supervised", config.pretrain.epochs, config.pretrain, section="pretrain"),
             Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]
 
 

@@ -10,8 +10,8 @@ differ only in the direction they take.
 
 from __future__ import annotations
 
-from . import register_recipe
 from .config import RecipeConfig
+from .registry import register_recipe
 from .stage import Stage
 
 

@@ -6,8 +6,8 @@ or from ImageNet weights through ``model.pretrained_path``.
 
 from __future__ import annotations
 
-from . import register_recipe
 from .config import RecipeConfig
+from .registry import register_recipe
 from .stage import Stage
 
 

@@ -51,7 +51,7 @@ class StageRunner(ABC):
     them) and runs its update loop (``updates``); checkpointing, DDP and the LR schedule's steps
     are common to all."""
 
-    kind: ClassVar[str]
+    kind: ClassVar[str]  # a name in depth_recipes.recipes.STAGE_KINDS, whose counts it trains by
 
     def __init__(self, stage: Stage, model: nn.Module, loss: LossFn, *, updates: int, seed: int, rank: int = 0,
                  world_size: int = 1, local_mode: bool = False, on_nonfinite: str = "raise") -> None:

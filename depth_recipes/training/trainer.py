@@ -207,8 +207,7 @@ class Trainer:
         batches = len(dataset) // self.world_size // stage.batch_size
         updates = batches // stage.batches_per_update
         if stage.epochs and updates == 0:
-            section = {"reptile": "meta", "fomaml": "meta"}.get(stage.kind, stage.name)
-            section = section if section in ("meta", "train", "pretrain") else "train"
+            section = stage.section
             raise ConfigError(f"Stage {stage.name}: {len(dataset)} training images make no full update "
                               f"({stage.batches_per_update} batch(es) of {section}.batch_size={stage.batch_size} "
                               f"on each of {self.world_size} process(es)); lower {section}.batch_size or raise "

@@ -31,7 +31,7 @@ from .._checks import (
 from .._wrapper import STATE_VERSION, check_header, check_saved_count, check_saved_optimizer
 from ..errors import NonFiniteError
 from ..functional import all_finite
-from ..meta import LerpSGD, apply_meta_step
+from ..lerp_sgd import LerpSGD, apply_meta_step
 from .optimizers import FunctionalOptimizer, sgd
 
 __all__ = ["BatchedReptile", "check_no_training_batchnorm"]

@@ -9,8 +9,8 @@ epochs, then 15 supervised); ``meta_only`` meta-learns for as many epochs as DSL
 
 from __future__ import annotations
 
-from . import register_recipe
 from .config import RecipeConfig
+from .registry import register_recipe
 from .stage import Stage
 
 

@@ -9,7 +9,7 @@ import torch
 
 from ..metrics import median_scaled
 from ..protocols import predict, protocol_for
-from ..report import depth_panels_figure, loss_curves_figure, meta_curves_figure, write_html_report
+from ..reporting import depth_panels_figure, loss_curves_figure, meta_curves_figure, write_html_report
 from ..training import build_model, create_test_dataset, load_weights, run_weights
 from .collect import cell_folder, finished_results
 from .schema import TREATED_RECIPES, Cell, Grid
