@@ -4,6 +4,7 @@ import dataclasses
 import os
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,6 +15,7 @@ from safetensors.torch import load_file
 from depth_recipes import standin
 from depth_recipes.cli import main
 from depth_recipes.models import DepthNet
+from depth_recipes.seeds import generator_of
 from depth_recipes.standin import (
     CLASSES,
     COLOURS,
@@ -80,7 +82,7 @@ def test_the_large_object_is_large_and_of_its_colour_class():
 def test_every_shape_is_inside_its_circumradius_and_unlike_the_others(shape):
     line = torch.linspace(-1.5, 1.5, 151)
     y, x = torch.meshgrid(line, line, indexing="ij")
-    masks = {s: standin._inside(i, x, y) for i, s in enumerate(SHAPES)}
+    masks = {s: standin.images._inside(i, x, y) for i, s in enumerate(SHAPES)}
     mask = masks[shape]
     assert mask.any() and not mask[x * x + y * y > 1.0001].any()
     for other, other_mask in masks.items():
@@ -100,7 +102,7 @@ def test_the_heldout_set_is_fixed_and_not_a_training_stream():
     assert images.shape == (300, 3, 32, 32) and labels.shape == (300,)
     again = heldout_set(32, 300)
     assert torch.equal(images, again[0]) and torch.equal(labels, again[1])
-    train = render_batch(300, 32, standin._generator("train", 0, 32))[0]
+    train = render_batch(300, 32, generator_of("standin", "train", 0, 32))[0]
     assert torch.cdist(images.flatten(1), train.flatten(1)).min() > 1  # no image in common
 
 
@@ -192,9 +194,10 @@ def test_the_accuracy_per_factor():
     def identity(x):
         return x
 
-    assert standin._accuracy(_Oracle(images, labels, lambda c: c), identity, images, labels) == {
+    assert standin.pretraining._accuracy(_Oracle(images, labels, lambda c: c), identity, images, labels) == {
         "accuracy": 1.0, "shape_accuracy": 1.0, "texture_accuracy": 1.0, "colour_accuracy": 1.0}
-    flipped = standin._accuracy(_Oracle(images, labels, lambda c: c ^ 1), identity, images, labels)  # other colour
+    other_colour = _Oracle(images, labels, lambda c: c ^ 1)
+    flipped = standin.pretraining._accuracy(other_colour, identity, images, labels)
     assert flipped == {"accuracy": 0.0, "shape_accuracy": 1.0, "texture_accuracy": 1.0, "colour_accuracy": 0.0}
 
 
@@ -251,23 +254,23 @@ def fake_training(monkeypatch):
     def fake(settings, out):
         calls.append(settings)
         time.sleep(0.2)  # long enough for concurrent callers to pile up on the lock
-        model = standin._create_classifier(settings)
-        standin._save_atomic(model.state_dict(), out, {"hash": settings.hash, "settings": settings.to_dict(),
-                                                             "accuracy": 0.0, "chance": 1 / 64})
+        model = standin.pretraining._create_classifier(settings)
+        report = {"hash": settings.hash, "settings": settings.to_dict(), "accuracy": 0.0, "chance": 1 / 64}
+        standin.pretraining._save_weights(model.state_dict(), out, report)
 
-    monkeypatch.setattr(standin, "pretrain_standin", fake)
+    monkeypatch.setattr(standin.cache, "pretrain_standin", fake)
     return calls
 
 
 def test_cache_dir_default(monkeypatch):
     monkeypatch.delenv("DEPTH_RECIPES_CACHE", raising=False)
-    assert standin.cache_dir() == standin.Path.home() / ".cache" / "depth_recipes" / "encoders"
+    assert standin.cache_dir() == Path.home() / ".cache" / "depth_recipes" / "encoders"
 
 
 def test_resolve_passes_paths_through():
     assert resolve_pretrained_path(None, "resnet18") is None
     assert resolve_pretrained_path("weights/r18.pt", "resnet18") == "weights/r18.pt"
-    assert resolve_pretrained_path(standin.Path("a/b.safetensors"), "resnet18") == "a/b.safetensors"
+    assert resolve_pretrained_path(Path("a/b.safetensors"), "resnet18") == "a/b.safetensors"
 
 
 def test_resolve_standin_makes_the_default_stand_in_once_and_depthnet_loads_it(cache, fake_training):
@@ -354,3 +357,10 @@ def test_cli_pretrain_encoder_bad_input_exits_2(tmp_path, capsys):
     assert "Unknown encoder 'resnet_nope'" in capsys.readouterr().err
     assert main(["pretrain-encoder", "--encoder", "resnet18", "--steps", "0", "--out", str(tmp_path / "w")]) == 2
     assert "Invalid steps: 0" in capsys.readouterr().err
+
+
+def test_cli_pretrain_encoder_out_a_folder_names_the_folder(tmp_path, capsys):
+    """--out naming an existing folder was answered "Stand-in weights file not found"."""
+    assert main(["pretrain-encoder", "--encoder", "resnet18", "--out", str(tmp_path), "--steps", "1"]) == 2
+    error = capsys.readouterr().err
+    assert f"{tmp_path} is a folder, not a weights file" in error and "resnet18-standin-" in error

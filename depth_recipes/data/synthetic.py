@@ -25,7 +25,6 @@ import functools
 import math
 import os
 import warnings
-import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -33,6 +32,7 @@ import torch
 from torch import Tensor
 
 from ..files import atomic_write
+from ..seeds import generator_of
 from .datasets import DepthDataset, field_of_view_intrinsics
 from .transforms import check_size
 
@@ -71,10 +71,6 @@ VAL_SEED_OFFSET = 1_000_003  # the "val" split: the test environments' indices, 
 PATTERNS = 5  # plain, stripes, checks, wood grain, noise
 
 
-def _generator(*keys) -> torch.Generator:
-    return torch.Generator().manual_seed(zlib.crc32("/".join(map(str, keys)).encode()))
-
-
 def _uniform(g: torch.Generator, low: float, high: float, *shape: int) -> Tensor:
     return low + (high - low) * torch.rand(shape or (), generator=g)
 
@@ -95,7 +91,7 @@ class Scene:
 
 @functools.lru_cache(maxsize=4096)  # layouts are deterministic per environment: draw each once
 def make_scene(preset: Preset, environment: int, seed: int = 0, name: str = "") -> Scene:
-    g = _generator("scene", name, seed, environment)
+    g = generator_of("scene", name, seed, environment)
     size = torch.stack([_uniform(g, *preset.room_width), _uniform(g, *preset.room_height),
                         _uniform(g, *preset.room_width)])
     n_boxes = int(torch.randint(preset.furniture[0], preset.furniture[1] + 1, (), generator=g))
@@ -196,7 +192,7 @@ def render_view(scene: Scene, preset: Preset, environment: int, view: int, size:
                 seed: int = 0, name: str = "") -> dict:
     """Image, planar depth, valid mask, intrinsics and pose (camera-to-world, 4 × 4; camera x right,
     y down, z forward; world y up) of one view of ``scene``."""
-    g = _generator("view", name, seed, environment, view)
+    g = generator_of("view", name, seed, environment, view)
     h, w = size
     intrinsics = field_of_view_intrinsics(h, w, float(_uniform(g, *preset.fov_deg)))
     fx, fy, cx, cy = (float(intrinsics[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
@@ -289,10 +285,10 @@ class SyntheticDataset(DepthDataset):
     """``create_dataset("synthetic/<preset>", split)``: a procedural RGB-D dataset, no download.
 
     Args:
-        preset: one of :data:`PRESETS`.
+        preset: one of `PRESETS`.
         split: ``"train"``, ``"test"`` or ``"val"``. Train and test environments never overlap;
             ``"val"`` renders the test partition's environments with another scene seed
-            (:data:`VAL_SEED_OFFSET` added), so its rooms are new draws from the same preset,
+            (`VAL_SEED_OFFSET` added), so its rooms are new draws from the same preset,
             disjoint from both: pilot runs and hyperparameter choices look at it, never at test.
         environments: total environments (train + test): the scene-variety knob.
         views_per_environment: views rendered per environment.

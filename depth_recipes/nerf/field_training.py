@@ -19,7 +19,6 @@ import dataclasses
 import json
 import math
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from torch import Tensor
 
 from ..files import atomic_write
 from ..recipes.config import ConfigError
+from ..seeds import generator_of, seed_of
 from .field import RadianceField
 from .rays import box_bounds, camera_rays
 from .render import render_rays
@@ -115,10 +115,6 @@ def build_field(settings: NerfSettings, scene: SceneViews) -> RadianceField:
                          max_resolution=settings.max_resolution, hidden=settings.hidden)
 
 
-def _generator(*keys) -> torch.Generator:
-    return torch.Generator().manual_seed(zlib.crc32("/".join(map(str, keys)).encode()))
-
-
 def _lr(settings: NerfSettings, step: int) -> float:
     return settings.lr * 0.1 ** (step / settings.steps)
 
@@ -135,7 +131,7 @@ def train_field(settings: NerfSettings, scene: SceneViews, rays: RayBatch, targe
     from tqdm.auto import tqdm
 
     with torch.random.fork_rng(devices=[]):  # the field's initialisation, without touching the caller's RNG
-        torch.manual_seed(zlib.crc32(f"nerf/{settings.seed}".encode()))
+        torch.manual_seed(seed_of("nerf", settings.seed))
         field = build_field(settings, scene).to(device)
     optimizer = torch.optim.Adam(field.parameters(), lr=settings.lr, betas=(0.9, 0.99), eps=1e-15)
     checkpoint = folder / "checkpoint.pt"
@@ -163,7 +159,7 @@ def train_field(settings: NerfSettings, scene: SceneViews, rays: RayBatch, targe
     started = time.perf_counter()
     field.train()
     while step < end:
-        g = _generator(settings.seed, step)
+        g = generator_of(settings.seed, step)
         pick = torch.randint(0, rays.origins.shape[0], (settings.rays_per_step,), generator=g).to(device)
         for group in optimizer.param_groups:
             group["lr"] = _lr(settings, step)

@@ -76,7 +76,7 @@ def create_test_dataset(config: RecipeConfig, name: str) -> Dataset:
 def median_depth(dataset: Dataset, samples: int = 256) -> float:
     """The median valid depth over ``samples`` images of a fixed permutation (no global RNG)."""
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:samples]
-    depths = [dataset[i]["depth"][dataset[i]["valid"]] for i in order.tolist()]
+    depths = [sample["depth"][sample["valid"]] for sample in map(dataset.__getitem__, order.tolist())]
     return float(torch.cat(depths).median())
 
 
