@@ -6,6 +6,12 @@ docs_dir: docs
 site_dir: build/site
 use_directory_urls: false
 
+# The archived grids' cells (config, results and metrics of every run, tens of MB) stay in the
+# repository, not in the site; the grids' tables.md, report.html and results.csv, which pages
+# link, are kept.
+exclude_docs: |
+  grids/*/cells/
+
 # The content column is widened (and long code lines wrap) in docs/stylesheets/extra.css.
 extra_css:
   - stylesheets/extra.css
@@ -48,6 +54,9 @@ plugins:
             members_order: source
             filters: ["!^_"]
             merge_init_into_class: true
+            # The public classes derive from private ones (reptile_opt._wrapper.WrappedOptimizer):
+            # a "Bases:" line would name a class the reference does not document.
+            show_bases: false
 
 # Broken links are errors (strict); a page not yet in the nav is not (pages land concurrently).
 validation:
@@ -77,6 +86,7 @@ nav:
       - Depth-supervised NeRF: nerf.md
   - Measurements:
       - Results: results.md
+      - Benchmark protocol: protocol.md
       - Benchmarks: benchmarks.md
       - Scaling: scaling.md
   - API reference:
