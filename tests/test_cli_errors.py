@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
+import depth_recipes.cli
 import depth_recipes.training.run_folder
 from depth_recipes.cli import main
-from depth_recipes.recipes import ConfigError, Recipe, create_recipe
+from depth_recipes.recipes import ConfigError, create_recipe
 
 T = ["model.encoder=test_resnet", "data.train=synthetic/replica", "data.test=[synthetic/va]", "data.size=[32,32]",
      "device=cpu", "data.options={synthetic/replica: {environments: 3, views_per_environment: 4}, "
@@ -148,10 +149,10 @@ def test_full_disk_names_the_reason_and_the_file(tmp_path, capsys, monkeypatch):
 
 
 def test_ctrl_c_on_run_prints_the_resume_hint(tmp_path, capsys, monkeypatch):
-    def interrupted(self, out, **kwargs):
+    def interrupted(recipe, out, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(Recipe, "run", interrupted)
+    monkeypatch.setattr(depth_recipes.cli, "run_recipe", interrupted)
     assert main(["run", "supervised", "--out", str(tmp_path / "run"), *T]) == 130
     assert "interrupted; the same command resumes" in capsys.readouterr().err
 
