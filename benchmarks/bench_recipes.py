@@ -77,7 +77,7 @@ class StageRunner:
         self.updates = steps // self.stage.steps_per_update
         self.batches = self.updates * self.stage.batches_per_update
         self.trainer = Trainer(self.config, stages, out, progress=False)
-        seed_everything(self.config.seed, self.config.deterministic)  # as Trainer.fit does
+        seed_everything(self.config.seed)  # as Trainer.fit does (inside deterministic_algorithms)
         self.model = build_model(self.config).to(self.trainer.device)
         self.dataset = create_train_dataset(self.config)
         self.per_epoch = len(self.dataset) // self.stage.batch_size

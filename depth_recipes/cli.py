@@ -1,7 +1,7 @@
 """``depth-recipes``: list, show, run, eval, ablate, demo and export-pointcloud (``python -m depth_recipes``).
 
 Expected errors (an unknown recipe, key or dataset, a value of the wrong type, a run folder of
-another recipe, a missing or unreadable file: :data:`EXPECTED_ERRORS`) exit with status 2 and
+another recipe, a missing or unreadable file: `EXPECTED_ERRORS`) exit with status 2 and
 one line naming the valid choices; anything else is a bug and raises with its traceback.
 Progress lines of the library (``logging``, INFO) go to stderr.
 """
@@ -9,11 +9,14 @@ Progress lines of the library (``logging``, INFO) go to stderr.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+import torch
 
 from reptile_opt import NonFiniteError
 
@@ -22,9 +25,9 @@ from .data.io import DatasetFileError
 from .demo import DemoError, run_demo
 from .geometry import backproject, write_ply
 from .pipeline import run_recipe
-from .protocols import evaluate_all, predict
+from .protocols import NonFinitePredictionError, evaluate_all, predict
 from .recipes import create_recipe, list_recipes, recipe_description
-from .recipes.config import ConfigError, load_yaml_overrides, parse_overrides
+from .recipes.config import ConfigError, config_from_yaml, flatten_overrides, load_yaml_overrides, parse_overrides
 from .reporting import metrics_table
 from .standin import StandinError, add_pretrain_encoder_parser, run_pretrain_encoder
 from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights, shutdown_distributed
@@ -33,10 +36,13 @@ from .training.run_folder import WeightsFileError
 __all__ = ["main", "EXPECTED_ERRORS"]
 
 # Errors of the user's input or of the machine, answered in one line: OSError (a weights file or
-# dataset root not found, an --out that is a file or read-only, a full disk) and
+# dataset root not found, an --out that is a file or read-only, a full disk: see _expected, an
+# OSError about none of the user's paths is a bug of ours and keeps its traceback) and
 # FloatingPointError (a diverged run: NonFiniteError, DivergedError, non-finite predictions).
 EXPECTED_ERRORS = (ConfigError, DatasetFileError, WeightsFileError, DemoError, StandinError, OSError,
                    FloatingPointError)
+"""The errors the command line answers in one line with exit status 2 (bad input, a missing or
+unreadable file, a diverged run) instead of a traceback."""
 
 EPILOG_OVERRIDES = ("overrides are dotted key=value pairs, values parsed as YAML, e.g. "
                     "model.encoder=resnet18 data.size=[64,64] data.test=[synthetic/va,synthetic/nyu]; "
@@ -63,7 +69,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("overrides", nargs="*", metavar="key=value")
 
     evaluate = commands.add_parser("eval", help="test a run folder or a weights file on a dataset",
-                                   epilog="a weights file takes its model from the overrides (model.encoder=...)")
+                                   epilog="a weights file takes its model from the config stored in it "
+                                   "(model.*, data.size), else from the overrides (model.encoder=...)")
     evaluate.add_argument("run", help="a run folder, model.safetensors or checkpoint.pt")
     evaluate.add_argument("--data", required=True, help="a dataset name (depth_recipes.data.list_datasets())")
     evaluate.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -106,8 +113,9 @@ def _model_config(run: str, overrides: Sequence[str], data: str):
     user = parse_overrides(overrides)
     if path.is_dir():
         folder = RunFolder(path)
-        if not folder.config.is_file():
+        if not folder.config.is_file() and not folder.started:
             raise ConfigError(f"{path} is not a run folder (no config.yaml)")
+        folder.restore_config()  # a deleted config.yaml, from the config stored with the weights
         saved = load_yaml_overrides(folder.config)
         recipe = saved.pop("recipe", None)
         if recipe is None:
@@ -120,11 +128,34 @@ def _model_config(run: str, overrides: Sequence[str], data: str):
             print(f"note: the run's data.test_limit={saved['data.test_limit']} is reused (pass "
                   "data.test_limit=null for the whole test set)", file=sys.stderr)
     elif path.is_file():
-        saved, recipe, weights = {}, "supervised", path
+        saved, recipe, weights = _stored_model_keys(path), "supervised", path
     else:
         raise ConfigError(f"No run folder or weights file at {path}")
     config = create_recipe(recipe, overrides={**saved, **user, "data.test": [data]}).config
     return config, weights
+
+
+def _stored_model_keys(path: Path) -> dict:
+    """The model keys (``model.*``, ``data.size``) of the config a run stored in a weights file
+    (model.safetensors' metadata, a checkpoint's ``config``), so that it builds the model it holds
+    (a DPT head, an own model's factory); {} for a plain state_dict. Overrides go on top."""
+    import dataclasses
+
+    from safetensors import safe_open
+
+    try:
+        if path.suffix == ".safetensors":
+            with safe_open(str(path), "pt") as f:
+                text = json.loads((f.metadata() or {}).get("run", "{}")).get("config")
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            text = state.get("config") if isinstance(state, dict) else None
+    except Exception:  # unreadable: load_weights says so, naming the file
+        return {}
+    if not isinstance(text, str):
+        return {}
+    flat = flatten_overrides(dataclasses.asdict(config_from_yaml(text, str(path))))
+    return {k: v for k, v in flat.items() if k.startswith("model.") or k == "data.size"}
 
 
 def _protocol_words(metrics: dict) -> str:
@@ -208,12 +239,25 @@ def _export_pointcloud(args: argparse.Namespace) -> None:
         raise ConfigError(f"Invalid --index {args.index}: {args.data} has {len(dataset)} test images")
     item = dataset[args.index]
     depth = predict(load_weights(build_model(config), weights), item["image"][None], tuple(config.data.size))[0]
+    if not bool(torch.isfinite(depth).all()):  # as eval refuses it: a diverged run's NaN is no point cloud
+        bad = int((~torch.isfinite(depth)).sum())
+        raise NonFinitePredictionError(f"{args.run} predicts non-finite depth ({bad} of {depth.numel()} pixels of "
+                                       f"{args.data} image {args.index}); its weights ({weights.name}) hold NaN or "
+                                       "inf (a diverged run?), so no point cloud is written")
     points, colors = backproject(depth, item["intrinsics"], item["image"])
+    if not len(points):
+        raise ConfigError(f"{args.run} predicts no valid depth (none positive) for {args.data} image {args.index}: "
+                          f"no point cloud is written to {args.out}")
     write_ply(args.out, points, colors)
     print(f"wrote {len(points)} points to {args.out}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The `depth-recipes` command line (`argv`: the arguments, default `sys.argv[1:]`).
+
+    Returns:
+        The exit status: 0, or 2 after a one-line message for an `EXPECTED_ERRORS` error.
+    """
     parser = _parser()
     # key=value overrides may come before or after the options: argparse takes the ones after
     # an option as unknown arguments, so collect them here.
@@ -226,11 +270,75 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _dispatch(args)
     except EXPECTED_ERRORS as error:
+        if not _expected(error, args):
+            raise  # a bug of ours: its traceback and cause
         message = _message(error)
         print(f"depth-recipes {args.command}: error: {message}", file=sys.stderr)
         return 2
     finally:
         shutdown_distributed()  # the group it joined under torchrun, before interpreter exit can abort on it
+
+
+# OSErrors of the machine, whichever file they concern: a full disk or quota, a file-size limit,
+# a read-only filesystem, a failing disk, the network.
+MACHINE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO, errno.ECONNREFUSED,
+                  errno.ECONNRESET, errno.ETIMEDOUT, errno.ENETUNREACH, errno.EHOSTUNREACH}
+
+
+def _expected(error: BaseException, args: argparse.Namespace) -> bool:
+    """Whether ``error`` (one of EXPECTED_ERRORS) is the user's or the machine's, answered in one
+    line. An OSError is only where our code raised it with a message (no errno: "Weights file not
+    found: …"), where it is the machine's (MACHINE_ERRNOS) or where it concerns a path the user
+    gave (an argument, an override's value, or below one: a run folder's files); any other is our
+    own file handling going wrong, a bug."""
+    if not isinstance(error, OSError) or isinstance(error, DatasetFileError) or error.errno is None:
+        return True
+    if error.errno in MACHINE_ERRNOS:
+        return True
+    given = _user_paths(args)
+    for name in (error.filename, error.filename2):
+        if isinstance(name, (str, Path)) and str(name):
+            path = Path(name).resolve()
+            if any(path == p or path.is_relative_to(p) for p in given):
+                return True
+    return False
+
+
+def _user_paths(args: argparse.Namespace) -> list[Path]:
+    """Every string the user gave (arguments, overrides' values and the --config file's, recursively)
+    as a resolved path: the paths among them are the ones an expected OSError may concern."""
+    import yaml
+
+    found: list[str] = []
+
+    def walk(value) -> None:
+        if isinstance(value, str):
+            found.append(value)
+        elif isinstance(value, (list, tuple)):
+            for item in value:
+                walk(item)
+        elif isinstance(value, dict):
+            for item in value.values():
+                walk(item)
+
+    for key, value in vars(args).items():
+        if key == "overrides":
+            for override in value or []:
+                raw = override.partition("=")[2]
+                found.append(raw)
+                try:
+                    walk(yaml.safe_load(raw))
+                except yaml.YAMLError:
+                    pass
+        elif key != "command":
+            walk(value)
+    config = getattr(args, "config", None)
+    if config:
+        try:
+            walk(yaml.safe_load(Path(config).read_text()))
+        except (OSError, yaml.YAMLError, UnicodeDecodeError):
+            pass
+    return [Path(text).resolve() for text in found if text.strip() and "\0" not in text]
 
 
 def _message(error: BaseException) -> str:

@@ -21,7 +21,7 @@ import math
 import statistics
 from pathlib import Path
 
-from .ablate import Grid, ablation_table, finished_results, parse_grid, run_grid
+from .ablate import Grid, ablation_table, delta_table, finished_results, parse_grid, run_grid
 from .ablate.collect import cell_folder
 from .ablate.grid_report import depth_panels
 from .files import atomic_write_text
@@ -48,6 +48,7 @@ DEMO_OVERRIDES = {
     "data.test_limit": 120,
     "checkpoint_every": 256,
 }
+"""The overrides of every demo run: the `bench` preset on fewer training and test images, with a ResNet-18."""
 DEMO_GATE = 0.9  # every demo run's zero-shot AbsRel ≤ 0.9 × the constant prediction's
 DSL, MATCHED, META = "DSL", "DSL, compute-matched", "+Meta (meta_init)"
 AXES = ("model.encoder", "data.train", "data.test", "seed")  # the grid's axes, not its overrides
@@ -112,7 +113,7 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
              workers: int = 3) -> str:
     """Train (or resume) the three runs (``workers`` at a time, one thread each), write
     ``tables.md``, ``report.html`` and ``results.json``; the summary text. A run that fails raises
-    :class:`DemoError` naming its log."""
+    `DemoError` naming its log."""
     out = Path(out)
     grid = demo_grid(overrides)
     # All three at once, even on two cores: two at a time leaves one core idle while the third
@@ -129,10 +130,10 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
     tables = []
     for test in config.data.test:
         rows = {label: {config.seed: results[label][test]} for label in cells}
-        table, _ = ablation_table(rows, [(META, DSL), (META, MATCHED)], constant=constants[test])
+        table, deltas = ablation_table(rows, [(META, DSL), (META, MATCHED)], constant=constants[test])
         kind = "zero-shot: median scaling, 10 m cap" if test in zero_shot else "intra-dataset: no scaling"
         tables.append((f"{config.data.train} → {test} ({kind}, {len(create_test_dataset(config, test))} images)",
-                       table))
+                       table, delta_table(deltas)))
     drop, distance, iterations = _meta_activity(cell_folder(out, cells[META]).read_metrics())
     activity = (f"The meta stage acted: over its {iterations} meta-iterations the L = {config.meta.inner_steps} "
                 f"inner steps (α = {config.meta.inner_lr:g}) lowered the batch loss by {100 * drop:.1f} % in the "
@@ -141,14 +142,16 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
     if machines:  # a seed repeats bit for bit on one kind of host only: name it
         cpu, threads = machines[-1]["cpu"], machines[-1]["threads"]
         host = f" on {cpu}, {threads} thread{'s' * (threads != 1)} per run"
-    header = (f"{config.model.encoder} at {config.data.size[0]}×{config.data.size[1]} from random initialisation, "
+    model = config.model.factory or config.model.encoder + (" + DPT" if config.model.decoder == "dpt" else "")
+    header = (f"{model} at {config.data.size[0]}×{config.data.size[1]} from random initialisation, "
               f"trained on {config.data.train} ({config.data.train_limit} images) by the benchmark protocol "
               f"(preset=bench, half its data), seed {config.seed}, one run per method{host}. Errors (MAE, AbsRel, "
               "RMSE, in metres where they have units): lower is better; δ (%): higher is better; Δ: +Meta's "
               "change against the row named, in % of it (δ: in percentage points).")
     verdict = _verdict(results, zero_shot)
     gate = _gate_line(results, constants, zero_shot)
-    summary = "\n\n".join([header, *(f"### {heading}\n\n{table.to_markdown()}" for heading, table in tables),
+    summary = "\n\n".join([header, *(f"### {heading}\n\n{table.to_markdown()}\n\n{change.to_markdown()}"
+                                      for heading, table, change in tables),
                            gate, activity, f"**Verdict**: {verdict}"])
     atomic_write_text(out / "tables.md", summary + "\n")
 
@@ -159,8 +162,10 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
         panel_sections.append((f"Depth on {test}", f"predictions {shown}; depth and |error| in metres", figure))
     write_html_report(out / "report.html", "reptile-opt demo: meta-initialization vs DSL", [
         ("Setup", header, None),
-        *[(heading, "lower is better for MAE, AbsRel, RMSE; higher for δ; Δ of a single seed has no interval",
-           table) for heading, table in tables],
+        *[section for heading, table, change in tables for section in (
+            (heading, "one run per method; ↓/↑: lower/higher is better", table),
+            (f"{heading.split(' (')[0]}: Δ", "+Meta's change against each row, in % of it (δ: percentage points); "
+             "a single seed has no interval", change))],
         ("Verdict", f"{verdict} {gate} {activity}", None),
         ("Training loss", "meta stage: mean loss of the L inner steps per meta-iteration; DSL and the compute-matched "
          "DSL share seed and data order, so their curves start together and part as DSL's shorter cosine "

@@ -8,6 +8,7 @@ fsynced too so the rename survives a power loss.
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Callable
@@ -23,6 +24,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
     an exception the temporary file is removed and ``path`` is left as it was.
     """
     path = Path(path)
+    if path.is_dir():  # refused before anything is written; os.replace would name the temporary file
+        raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -33,6 +36,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        if error.errno is not None and error.filename in (None, name, tmp):
+            # A full disk or a file-size limit names no file, a failed rename the temporary one: the
+            # error names the file asked for (OSError picks the class from errno), the original its cause.
+            raise OSError(error.errno, error.strerror or os.strerror(error.errno), str(path)) from error
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -41,10 +51,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:
+    """Write `text` to `path` atomically (`atomic_write`); returns the path."""
     return atomic_write(path, lambda p: p.write_text(text, encoding=encoding))
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> Path:
+    """Write `data` to `path` atomically (`atomic_write`); returns the path."""
     return atomic_write(path, lambda p: p.write_bytes(data))
 
 

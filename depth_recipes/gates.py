@@ -9,7 +9,7 @@ the same test images, against these gates:
 * zero-shot (median-scaled) test sets: ≤ 0.85 × the constant's AbsRel;
 * intra-dataset test sets: ≤ 0.6 × the constant's.
 
-The constant is the training set's median depth (:func:`depth_recipes.training.median_depth`, the
+The constant is the training set's median depth (`depth_recipes.training.median_depth`, the
 value the decoder starts at); under median scaling any constant scores the same.
 """
 
@@ -27,10 +27,16 @@ from .training import create_test_dataset, create_train_dataset, median_depth
 __all__ = ["GATES", "Gate", "constant_scores", "check_gates"]
 
 GATES = {"cross": 0.85, "intra": 0.6}
+"""The largest ratio of a baseline's AbsRel to the constant prediction's, by protocol (`cross`: zero-
+shot, median-scaled; `intra`: intra-dataset)."""
 
 
 @dataclass(frozen=True)
 class Gate:
+    """A baseline's learning gate on one test set: its AbsRel against the constant prediction's on the same
+    images; `ratio` is their quotient, `limit` the protocol's gate (`GATES`), and `passed` whether the
+    ratio is within it.
+    """
     test: str
     protocol: str  # "intra" or "cross"
     abs_rel: float
@@ -74,7 +80,7 @@ def constant_scores(config: RecipeConfig, depth: float | None = None) -> dict[st
 
 def check_gates(config: RecipeConfig, results: dict[str, dict[str, float]],
                 constants: dict[str, dict[str, float]] | None = None) -> list[Gate]:
-    """One :class:`Gate` per test set of ``results`` (a run's results.json)."""
+    """One `Gate` per test set of ``results`` (a run's results.json)."""
     constants = constant_scores(config) if constants is None else constants
     return [Gate(test, protocol_for(config.data.train, test).name, results[test]["abs_rel"],
                  constants[test]["abs_rel"]) for test in results]

@@ -9,6 +9,8 @@ __all__ = ["REDUCTIONS", "l2_loss", "second_order_smoothness", "DepthLoss"]
 
 
 REDUCTIONS = ("image", "pixel")
+"""The reductions of `l2_loss`: `image` (the paper's eq. 1, every image weighs the same) or `pixel`
+(one mean over the batch's valid pixels)."""
 
 
 def l2_loss(pred: Tensor, gt: Tensor, valid: Tensor | None = None, *, reduction: str = "image") -> Tensor:
@@ -62,7 +64,7 @@ def _mean_or_zero(t: Tensor) -> Tensor:
 class DepthLoss(nn.Module):
     """``l2 + smoothness_weight · second-order smoothness`` (the authors' recipe uses 0.001).
 
-    ``reduction`` is :func:`l2_loss`'s (default ``"image"``, the paper's eq. 1).
+    ``reduction`` is `l2_loss`'s (default ``"image"``, the paper's eq. 1).
     """
 
     def __init__(self, smoothness_weight: float = 0.0, edge_aware: bool = True, *,

@@ -26,7 +26,9 @@ from torch import Tensor
 __all__ = ["METRIC_NAMES", "EIGEN_CROP", "compute_depth_metrics", "DepthEvaluator", "median_scaled"]
 
 METRIC_NAMES = ("mae", "abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+"""The metrics `compute_depth_metrics` returns, in order."""
 EIGEN_CROP = (45, 471, 41, 601)  # NYUv2 rows 45:471, cols 41:601 of 480 × 640
+"""Eigen's NYUv2 evaluation crop (top, bottom, left, right) of a 480 × 640 image: rows 45:471, columns 41:601."""
 
 Crop = str | tuple[int, int, int, int] | None
 

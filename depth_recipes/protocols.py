@@ -7,7 +7,7 @@
 Predictions are made at the training resolution (``data.size``) and resized bilinearly to the
 ground truth's; metrics are averaged over images, as the paper's code base does. This is the
 evaluation layer: it uses the training layer's data helpers, never the trainer (which takes
-:func:`evaluate_all` as an argument).
+`evaluate_all` as an argument).
 """
 
 from __future__ import annotations
@@ -34,6 +34,10 @@ class NonFinitePredictionError(FloatingPointError):
 
 @dataclass(frozen=True)
 class Protocol:
+    """An evaluation protocol (`protocol_for`): `name` is `"intra"` or `"cross"`; ground truth is scored in
+    (`min_valid_depth`, `cap`] metres, predictions median-scaled if `median_scale`, and `crop` names an
+    evaluation crop (`"eigen"` for NYUv2) or None.
+    """
     name: str  # "intra" or "cross"
     cap: float
     median_scale: bool
@@ -42,6 +46,10 @@ class Protocol:
 
 
 def protocol_for(train: str, test: str) -> Protocol:
+    """The protocol of a (`train`, `test`) dataset pair: `intra` (the dataset's cap, no median scaling;
+    NYUv2 with the Eigen crop) when they are the same dataset, else `cross` (10 m cap, per-image median
+    scaling).
+    """
     if train == test:
         if test == "nyuv2":
             return Protocol("intra", 10.0, False, "eigen", min_valid_depth=1e-3)
@@ -63,6 +71,14 @@ def predict(model: nn.Module, image: torch.Tensor, size: tuple[int, int]) -> tor
 
 def evaluate(model: nn.Module, dataset, protocol: Protocol, size: tuple[int, int], *, batch_size: int = 8,
              progress: bool | None = None, desc: str = "eval") -> dict[str, float]:
+    """Score `model` on `dataset` under `protocol`, predicting at the training `size` (H, W).
+
+    Returns:
+        The metrics (`METRIC_NAMES`, averaged over images) by name.
+
+    Raises:
+        NonFinitePredictionError: the model predicts NaN or infinite depth.
+    """
     device = next(model.parameters()).device
     evaluator = DepthEvaluator(cap=protocol.cap, median_scale=protocol.median_scale, crop=protocol.crop,
                                min_valid_depth=protocol.min_valid_depth)

@@ -1,6 +1,6 @@
 """Tables in the paper's layout, loss curves and depth panels, and a self-contained HTML report.
 
-A :class:`Table` is the one table model: built once from values, rendered to Markdown
+A `Table` is the one table model: built once from values, rendered to Markdown
 (``tables.md``, the terminal) and to HTML (``report.html``) without re-parsing, so a label may
 hold any character. Figures are built on matplotlib's object API (``matplotlib.figure.Figure``):
 the user's pyplot backend and open figures are never touched.
@@ -22,13 +22,23 @@ import torch
 
 from .files import atomic_write_text
 
-__all__ = ["Table", "TABLE_METRICS", "ERROR_VARIANCE", "format_values", "metrics_table", "comparison_table",
+__all__ = ["Table", "TABLE_METRICS", "ERROR_VARIANCE", "delta_header", "format_values", "metrics_table",
+           "comparison_table",
            "change_percent", "loss_curves_figure", "depth_panels_figure", "meta_curves_figure", "write_html_report"]
 
 # (key, header, scale): the paper's columns, δ in %.
-TABLE_METRICS = (("mae", "MAE", 1.0), ("abs_rel", "AbsRel", 1.0), ("rmse", "RMSE", 1.0),
-                 ("delta1", "δ1 %", 100.0), ("delta2", "δ2 %", 100.0), ("delta3", "δ3 %", 100.0))
-ERROR_VARIANCE = ("error_var", "Var|e|", 1.0)  # the supplement's Var|pred − gt|
+TABLE_METRICS = (("mae", "MAE (m) ↓", 1.0), ("abs_rel", "AbsRel ↓", 1.0), ("rmse", "RMSE (m) ↓", 1.0),
+                 ("delta1", "δ1 (%) ↑", 100.0), ("delta2", "δ2 (%) ↑", 100.0), ("delta3", "δ3 (%) ↑", 100.0))
+"""The paper's table columns as (metric key, header, scale): errors in metres, δ in %; ↓/↑: which way is better."""
+ERROR_VARIANCE = ("error_var", "Var|e| (m²) ↓", 1.0)  # the supplement's Var|pred − gt|
+"""The supplement's error-variance column (Var|pred − gt|), as (key, header, scale)."""
+
+
+def delta_header(key: str, header: str) -> str:
+    """The header of a metric's Δ column: ``ΔAbsRel (%) ↓`` (in % of the baseline), ``Δδ1 (pp) ↑``
+    (δ: in percentage points)."""
+    name = header.split(" (")[0].rstrip(" ↓↑")
+    return f"Δ{name} (pp) ↑" if key.startswith("delta") else f"Δ{name} (%) ↓"
 
 
 @dataclass
@@ -199,7 +209,7 @@ def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: 
 
 def write_html_report(path: str | Path, title: str, sections: Sequence[tuple[str, str, object]]) -> Path:
     """A single HTML file, images inlined. ``sections``: (heading, text, content), where content is
-    a :class:`Table`, a matplotlib figure, or None."""
+    a `Table`, a matplotlib figure, or None."""
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}"

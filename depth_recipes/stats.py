@@ -12,9 +12,9 @@ centred away from zero. For each comparison this module gives
   signed-rank test's (with 5 pairs its smallest two-sided p is 0.0625: it cannot reach 0.05),
 * the effect size d_z = mean / sd of the differences,
 * the smallest difference the paired t-test would detect with a given power at this n and this
-  spread (:meth:`PairedComparison.detectable`): what a "no difference shown" can rule out,
+  spread (`PairedComparison.detectable`): what a "no difference shown" can rule out,
 
-and :func:`holm` adjusts a table's p-values for multiplicity (Holm's step-down method, which
+and `holm` adjusts a table's p-values for multiplicity (Holm's step-down method, which
 controls the family-wise error rate). With no spread in the differences (all seeds agree
 exactly) no test is defined: p is reported as ``None``, never as 0.
 """
@@ -31,6 +31,7 @@ __all__ = ["PairedComparison", "paired_comparison", "holm", "PERCENT_METRICS"]
 
 # Metrics that are percentages: their change is reported in percentage points, not relative.
 PERCENT_METRICS = ("delta1", "delta2", "delta3")
+"""The metrics that are fractions: their changes are reported in percentage points, not relative."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,7 @@ class PairedComparison:
 
     def change(self, value: float | None = None) -> float:
         """``value`` (default: the mean difference) as a change: % of the baseline, or percentage
-        points for the fractions of :data:`PERCENT_METRICS` (stored in [0, 1])."""
+        points for the fractions of `PERCENT_METRICS` (stored in [0, 1])."""
         value = self.mean_diff if value is None else value
         if self.points:
             return 100.0 * value

@@ -177,6 +177,11 @@ class WrappedOptimizer(Optimizer):
         max_consecutive_skips = check_count("max_consecutive_skips", max_consecutive_skips)
         if on_nonfinite == "skip" and not check_finite:
             raise ValueError("Invalid on_nonfinite: 'skip' needs check_finite=True")
+        if check_finite and any(p.is_meta for group in inner.param_groups for p in group["params"]):
+            # their values cannot be read, so not checked: refused before anything changes
+            raise ValueError(f"{type(self).__name__}: parameters on the meta device (shapes without data) cannot "
+                             "be checked for non-finite values; materialize them first (module.to_empty(device=...) "
+                             "and initialize), or pass check_finite=False")
         if module is not None and not isinstance(module, nn.Module):
             raise TypeError(f"Invalid module: expected a torch.nn.Module, got {type(module).__name__}")
         install_compile_support(type(self))

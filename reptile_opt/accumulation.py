@@ -169,6 +169,20 @@ class GradientAccumulation(WrappedOptimizer):
         if local and self.accumulation_steps > 1:
             torch._foreach_div_(local, float(self.accumulation_steps))
 
+    def restart_window(self) -> None:
+        """Discard the window's gradients and micro-batches, counting no skip: the next ``step()``
+        begins the window again.
+
+        For a ``torch.amp.GradScaler`` whose ``scaler.step(opt)`` found the window's scaled
+        gradients overflowing and so never called the window's last ``step()``: the loop replays
+        the window's micro-batches at the lowered scale. The weights and inner state are
+        untouched (no step was taken); the module's buffers are the loop's to put back.
+        """
+        self.inner.zero_grad(set_to_none=True)
+        self.micro_step_count = 0
+        self._losses_finite = True
+        self.last_outcome = None
+
     def _skip_window(self, what: str) -> None:
         self.inner.zero_grad(set_to_none=True)
         self.micro_step_count = 0

@@ -462,10 +462,12 @@ def test_tables_md(ran):
     assert text.index("## Intra-dataset") < text.index("## Zero-shot cross-dataset")
     assert "### synthetic/replica → synthetic/replica (intra-dataset: no scaling)" in text
     assert "### synthetic/replica → synthetic/va (zero-shot cross-dataset: median scaling, 10 m cap)" in text
-    assert "| method | n | MAE | AbsRel | RMSE | δ1 % | δ2 % | δ3 % |" in text
+    assert "| method | n | MAE (m) ↓ | AbsRel ↓ | RMSE (m) ↓ | δ1 (%) ↑ | δ2 (%) ↑ | δ3 (%) ↑ |" in text
+    assert "| comparison | pairs | ΔMAE (%) ↓ | ΔAbsRel (%) ↓ | ΔRMSE (%) ↓ | Δδ1 (pp) ↑ |" in text
     rows = [line for line in text.splitlines() if line.startswith("| supervised | 2 |")]
     assert len(rows) == 2 and all(line.count(" ± ") == 6 for line in rows)
-    assert text.count("| meta_init vs supervised, Δ | 2 |") == 2  # paired over 2 seeds
+    assert text.count("| meta_init vs supervised | 2 |") == 2  # paired over 2 seeds, in the Δ tables
+    assert [n for n in range(1, 6) if f"**Table {n}.**" in text] == [1, 2, 3, 4]  # numbered: 2 per train → test
     assert text.count("| constant prediction (training median) |") == 2
     assert text.count("* meta_init vs supervised: AbsRel ") == 2 and "Learning gate (intra-dataset" in text
     assert "4 of 5 cells finished; seeds [0, 1, 7]" in text
@@ -476,10 +478,11 @@ def test_tables_md(ran):
 @pytest.mark.slow
 def test_report_html_is_self_contained(ran):
     text = (ran[0] / "report.html").read_text()
-    assert text.count("src='data:image/png;base64,") >= 2  # loss curves and depth panels
+    assert text.count("src='data:image/png;base64,") >= 3  # the effects' forest plot, loss curves, depth panels
+    assert "<h2>Effects</h2>" in text and "<th>ΔAbsRel (%) ↓</th>" in text
     assert "Training loss: resnet18 on synthetic/replica" in text
     assert "Depth on synthetic/va: resnet18 trained on synthetic/replica" in text
-    assert "<th>AbsRel</th>" in text and "Failed cells" in text and "seed7" in text
+    assert "<th>AbsRel ↓</th>" in text and "Failed cells" in text and "seed7" in text
     assert "http://" not in text and "https://" not in text
 
 

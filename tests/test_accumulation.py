@@ -5,7 +5,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from reptile_opt import GradientAccumulation
+from reptile_opt import GradientAccumulation, StepOutcome
 from reptile_opt.testing import strategies as rst
 
 
@@ -130,3 +130,38 @@ def test_a_closure_with_sgd_equals_the_plain_loop_and_lbfgs_may_re_evaluate():
     for xm, ym in zip(x.chunk(2), y.chunk(2), strict=True):
         lbfgs.step(closure_for(model, lbfgs, xm, ym))
     assert lbfgs.micro_step_count == 0 and lbfgs.inner.state[next(model.parameters())]["n_iter"] == 4
+
+
+def test_restart_window_replays_a_window_a_gradscaler_found_overflowing():
+    """scaler.step(opt) never calls the window's last step() when the gradients overflow;
+    restart_window() drops the window uncounted, and replaying it at the halved scale equals a
+    run without the overflow (scaling by powers of two is exact)."""
+    model, reference = linear(), linear()
+    opt = GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2)
+    plain = GradientAccumulation(torch.optim.SGD(reference.parameters(), lr=0.1), 2)
+    scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 8)
+    g = torch.Generator().manual_seed(0)
+    windows = [[(torch.randn(4, 3, generator=g, dtype=torch.float64),
+                 torch.randn(4, 2, generator=g, dtype=torch.float64)) for _ in range(2)] for _ in range(3)]
+    for w, window in enumerate(windows):
+        for attempt in range(2 if w == 1 else 1):  # window 1 overflows once
+            for i, (x, y) in enumerate(window):
+                opt.zero_grad()
+                scaler.scale(torch.nn.functional.mse_loss(model(x), y)).backward()
+                if i == 0:
+                    opt.step()
+                    continue
+                if attempt == 0 and w == 1:
+                    model.weight.grad.fill_(float("inf"))
+                scaler.step(opt)
+                scaler.update()
+            if opt.last_outcome is not StepOutcome.STEPPED:
+                assert opt.micro_step_count == 1  # the scaler did not call the window's last step()
+                opt.restart_window()
+                assert opt.micro_step_count == 0 and all(p.grad is None for p in model.parameters())
+        for x, y in window:
+            plain.zero_grad()
+            torch.nn.functional.mse_loss(reference(x), y).backward()
+            plain.step()
+    assert (opt.window_count, opt.skipped_steps, scaler.get_scale()) == (3, 0, 2.0 ** 7)
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), reference.parameters(), strict=True))

@@ -202,7 +202,7 @@ def test_each_process_that_trains_the_folder_is_recorded(finished, tmp_path):
     folder.record_machine({"resumed": True})
     assert [row["resumed"] for row in folder.read_machines()] == [False, True, True]
     folder.machine.write_text('{"host"\n{"host": "a"}\n')
-    with pytest.raises(DamagedFileError, match="machine.jsonl cannot be read"):
+    with pytest.raises(DamagedFileError, match="machine.jsonl line 1 is not a JSON row"):
         folder.read_machines()
     assert RunFolder(tmp_path / "never-trained").read_machines() == []
 

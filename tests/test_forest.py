@@ -19,7 +19,7 @@ from depth_recipes.ablate.forest import (
     results_rows,
     scores,
 )
-from depth_recipes.ablate.tables import ablation_table
+from depth_recipes.ablate.tables import ablation_table, delta_table
 
 ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = "recipe,encoder,train,test,seed,abs_rel,protocol,method,label,cell"
@@ -43,9 +43,11 @@ def table_cells(rows, test: str) -> str:
     """The AbsRel Δ cell of ablation_table (what tables.md prints) for meta_init vs dsl on ``test``."""
     runs = {m: {int(r["seed"]): {"abs_rel": float(r["abs_rel"])} for r in rows
                 if r["method"] == m and r["test"] == test} for m in ("dsl", "meta_init")}
-    table, _ = ablation_table(runs, [("meta_init", "dsl")], metrics=[("abs_rel", "AbsRel", 1.0)])
-    [row] = [r for r in table.rows if r[0].endswith(", Δ")]
-    return row[table.header.index("AbsRel")]
+    metrics = [("abs_rel", "AbsRel ↓", 1.0)]
+    _, cells = ablation_table(runs, [("meta_init", "dsl")], metrics=metrics)
+    table = delta_table(cells, metrics)
+    [row] = table.rows
+    return row[table.header.index("ΔAbsRel (%) ↓")]
 
 
 def drawn_intervals(figure: Figure) -> list[tuple[float, float]]:

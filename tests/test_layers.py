@@ -19,7 +19,7 @@ LAYERS = [
 
 
 # The parts below every layer: they import none of the layers.
-PARTS = ["data", "models", "losses", "metrics", "geometry", "files", "stats", "standin", "seeds"]
+PARTS = ["data", "models", "dpt", "losses", "metrics", "geometry", "files", "stats", "standin", "seeds"]
 
 
 def module_name(path: Path) -> str:

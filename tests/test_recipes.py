@@ -500,3 +500,10 @@ def test_every_stage_kind_has_one_runner_and_its_section():
     assert sections["pretrain"] == ["pretrain", "train"]
     assert sections["meta_init"] == ["meta", "train"] and sections["maml"] == ["meta", "train"]
     assert sections["grad_accum"] == ["train", "train"]  # setting 1's first stage trains on train's settings
+
+
+def test_a_run_leaves_the_process_deterministic_setting_as_it_was(tmp_path):
+    """The run is deterministic inside; the caller's torch settings are theirs afterwards."""
+    assert not torch.are_deterministic_algorithms_enabled()
+    run("supervised", tmp_path)
+    assert not torch.are_deterministic_algorithms_enabled()

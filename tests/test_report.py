@@ -22,7 +22,7 @@ RUN = {"mae": 0.5, "abs_rel": 0.1, "rmse": 0.7, "delta1": 0.8, "delta2": 0.9, "d
 def test_a_pipe_or_markup_in_a_label_stays_in_its_cell():
     table = metrics_table({"DSL | lr <1e-3>": [RUN], "+Meta": [RUN, {**RUN, "abs_rel": 0.2}]})
     markdown = table.to_markdown().splitlines()
-    assert markdown[0] == "| method | MAE | AbsRel | RMSE | δ1 % | δ2 % | δ3 % |"
+    assert markdown[0] == "| method | MAE (m) ↓ | AbsRel ↓ | RMSE (m) ↓ | δ1 (%) ↑ | δ2 (%) ↑ | δ3 (%) ↑ |"
     assert markdown[1] == "|---|" + "---:|" * 6
     assert markdown[2].startswith("| DSL \\| lr <1e-3> | 0.500 |")
     assert markdown[3] == ("| +Meta | 0.500 ± 0.000 | 0.150 ± 0.071 | 0.700 ± 0.000 | 80.0 ± 0.0 | 90.0 ± 0.0 "

@@ -7,16 +7,17 @@ trained by its own process (``--workers N`` local processes, or one Ray task eac
 ``--backend ray``); a cell writes only into its folder, and the driver collects the folders
 into ``results.csv``, ``tables.md`` and ``report.html``.
 
-=============  =============================================================================
-``schema``     the grid file's structured configs, ``parse_grid``, ``load_grid``
-``backends``   ``run_cell_process`` and the local (thread pool) and Ray backends over it
-``cell``       the cell process's entry point (not imported here: ``python -m`` runs it)
-``status``     ``status.json`` and ``grid.yaml``
-``collect``    the finished cells and ``results.csv``
-``tables``     ``tables.md``; :func:`compare_methods` computes every Δ% cell
-``report``     ``report.html``
-``runner``     ``run_grid`` and ``collect``
-=============  =============================================================================
+| Module        | What it holds                                                              |
+|---------------|----------------------------------------------------------------------------|
+| `schema`      | the grid file's structured configs, `parse_grid`, `load_grid`              |
+| `backends`    | `run_cell_process` and the local (thread pool) and Ray backends over it    |
+| `cell`        | the cell process's entry point (not imported here: `python -m` runs it)    |
+| `status`      | `status.json` and `grid.yaml`                                              |
+| `collect`     | the finished cells and `results.csv`                                       |
+| `tables`      | `tables.md`; `compare_methods` computes every Δ% cell                      |
+| `grid_report` | `report.html`                                                              |
+| `forest`      | the forest plot of paired Δ AbsRel with intervals                          |
+| `runner`      | `run_grid` and `collect`                                                   |
 """
 
 from .backends import CellOutcome, LocalBackend, RayBackend, cell_command, run_cell_process
@@ -24,10 +25,10 @@ from .collect import METRIC_COLUMNS, RESULT_COLUMNS, finished_results, write_res
 from .grid_report import write_report
 from .runner import MAX_EXIT_STATUS, AblationResult, collect, run_grid
 from .schema import Cell, CellSpec, CompareSpec, Grid, GridError, GridSpec, Method, MethodSpec, load_grid, parse_grid
-from .tables import ablation_table, compare_methods, grid_tables, write_tables
+from .tables import ablation_table, compare_methods, delta_table, grid_tables, write_tables
 
 __all__ = ["GridError", "GridSpec", "MethodSpec", "CellSpec", "CompareSpec", "Method", "Cell", "Grid", "load_grid",
            "parse_grid", "CellOutcome", "AblationResult", "MAX_EXIT_STATUS", "LocalBackend", "RayBackend",
            "cell_command", "run_cell_process", "run_grid", "collect", "finished_results", "write_results_csv",
-           "write_tables", "write_report", "grid_tables", "ablation_table", "compare_methods", "RESULT_COLUMNS",
-           "METRIC_COLUMNS"]
+           "write_tables", "write_report", "grid_tables", "ablation_table", "delta_table", "compare_methods",
+           "RESULT_COLUMNS", "METRIC_COLUMNS"]

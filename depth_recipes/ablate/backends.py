@@ -1,6 +1,6 @@
-"""Where cells run. Every backend runs :func:`run_cell_process` per cell: a thread pool of
+"""Where cells run. Every backend runs `run_cell_process` per cell: a thread pool of
 ``workers`` threads locally, one Ray task per cell remotely. A backend reports each cell's
-:class:`CellOutcome` as it ends; the driver (``run_grid``) writes status and tables from them.
+`CellOutcome` as it ends; the driver (``run_grid``) writes status and tables from them.
 """
 
 from __future__ import annotations
@@ -30,13 +30,19 @@ __all__ = ["PARENT_PID_VARIABLE", "CellOutcome", "CellCommand", "cell_spec", "ce
 
 # The cell process's parent: it exits at once if that is not its parent any more (it died first).
 PARENT_PID_VARIABLE = "DEPTH_RECIPES_PARENT_PID"
+"""The environment variable naming a cell process's parent: the cell exits at once if its parent is gone."""
 # The command line of a cell process from its spec; tests stub it to schedule without training.
 CellCommand = Callable[[Mapping[str, Any]], Sequence[str]]
+"""The type of a function from a cell's spec to its process's command line (`cell_command`; tests stub it)."""
 Report = Callable[["CellOutcome"], None]
 
 
 @dataclass
 class CellOutcome:
+    """How one cell's process ended: `status` is `"finished"`, `"skipped"` (finished before this run) or
+    `"failed"`; `wall_s` its time, `log` its log file, `message` the error's last line, `host` where it
+    ran.
+    """
     cell: str
     status: str  # "finished", "skipped" (finished before this run), "failed"
     wall_s: float = 0.0
@@ -46,11 +52,15 @@ class CellOutcome:
 
 
 def cell_spec(cell: Cell, out: Path, threads: int) -> dict[str, Any]:
+    """What a cell's process needs, as JSON-able data: the recipe, its overrides, the cell's folder under
+    `out/cells/` and its number of threads.
+    """
     return {"recipe": cell.method.recipe, "overrides": dict(cell.overrides), "folder": str(out / "cells" / cell.name),
             "threads": threads}
 
 
 def cell_command(spec: Mapping[str, Any]) -> list[str]:
+    """The command line of a cell process: `python -m depth_recipes.ablate.cell SPEC` (`spec` as JSON)."""
     return [sys.executable, "-m", "depth_recipes.ablate.cell", json.dumps(spec)]
 
 
@@ -198,7 +208,7 @@ class RayBackend:
                 ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
             except (ConnectionError, ValueError, RuntimeError) as error:
                 raise ConfigError(f"Could not connect to the Ray cluster at --ray-address {self.address}: "
-                                  f"{str(error).splitlines()[0] if str(error) else type(error).__name__}") from None
+                                  f"{str(error).splitlines()[0] if str(error) else type(error).__name__}") from error
         task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=2)(run_cell_process)
         pending = {task.remote(cell_spec(cell, out, self.cpus), command=self.command): cell for cell in cells}
         try:
@@ -207,10 +217,12 @@ class RayBackend:
                 for ref in done:
                     cell = pending.pop(ref)
                     try:
-                        outcome = cell_outcome(cell, out, ray.get(ref))
-                    except Exception as error:  # the task itself was lost (node died, retries spent)
+                        result = ray.get(ref)
+                    except ray.exceptions.RayError as error:  # the task itself was lost (node died, retries spent)
                         outcome = CellOutcome(cell.name, "failed", 0.0, str(out / "cells" / cell.name / "log.txt"),
                                               f"Ray task failed: {str(error).splitlines()[0]}")
+                    else:  # reading the outcome from the cell's folder: an error here is a bug, and raises
+                        outcome = cell_outcome(cell, out, result)
                     report(outcome)
         finally:
             for ref in pending:
@@ -232,7 +244,8 @@ def _check_reachable(address: str | None, timeout: float = 10.0) -> None:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
     except OSError as error:
         raise ConfigError(f"Could not reach the Ray cluster at --ray-address {address}: "
-                          f"{error.strerror or error}") from None
+                          f"{error.strerror or error}") from error
 
 
 Backend = LocalBackend | RayBackend
+"""A backend `run_grid` accepts: `LocalBackend` or `RayBackend`."""

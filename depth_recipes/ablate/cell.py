@@ -41,6 +41,13 @@ def _die_with_parent() -> None:
 
 
 def main(argv: Sequence[str]) -> int:
+    """Train one cell: `argv[0]` is its spec (`cell_spec`, as JSON). It holds the folder's lock while
+    it runs the recipe into the folder (`run_recipe`); on Linux it is killed when the driver that
+    started it dies.
+
+    Returns:
+        0 (a failure raises, and the process exits non-zero).
+    """
     _die_with_parent()
     spec = json.loads(argv[0])
     torch.set_num_threads(spec["threads"])

@@ -20,20 +20,26 @@ __all__ = ["RESULT_COLUMNS", "METRIC_COLUMNS", "EXTRA_COLUMNS", "cell_folder", "
 # machine): enough to count it as finished and rebuild the tables and curves, without its weights;
 # and, where the cell has it, the record of its hosts (cells trained before it existed have none).
 ARCHIVED_FILES = ("config.yaml", "results.json", "metrics.jsonl")
+"""The files of a cell folder an archived grid keeps: enough to count it finished and rebuild its tables and curves."""
 ARCHIVED_IF_PRESENT = ("machine.jsonl",)
+"""The files an archived cell keeps where it has them (the record of its hosts)."""
 
 RESULT_COLUMNS = ("recipe", "encoder", "train", "test", "seed")
+"""The key columns of `results.csv`: one row per (cell, test set)."""
 METRIC_COLUMNS = ("mae", "abs_rel", "rmse", "delta1", "delta2", "delta3", "sq_rel", "rmse_log", "error_var",
                   "images")
+"""The metric columns of `results.csv` (`images`: the number of test images)."""
 EXTRA_COLUMNS = ("protocol", "method", "label", "cell")
+"""The descriptive columns of `results.csv`: the test protocol, the grid's method and label, the cell's folder name."""
 
 
 def cell_folder(grid_out: Path, cell: Cell) -> RunFolder:
+    """The `RunFolder` of `cell` in the grid folder `grid_out` (`cells/<cell name>`)."""
     return RunFolder(grid_out / "cells" / cell.name)
 
 
 def cell_finished(out: Path, cell: Cell) -> bool:
-    """A finished run folder, or an archived one: its :data:`ARCHIVED_FILES` and no checkpoint left
+    """A finished run folder, or an archived one: its `ARCHIVED_FILES` and no checkpoint left
     (an archive keeps no weights; an interrupted run always has a checkpoint.pt or no results)."""
     folder = cell_folder(out, cell)
     if folder.finished:

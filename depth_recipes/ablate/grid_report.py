@@ -12,9 +12,10 @@ from ..protocols import predict, protocol_for
 from ..reporting import depth_panels_figure, loss_curves_figure, meta_curves_figure, write_html_report
 from ..training import build_model, create_test_dataset, load_weights, run_weights
 from .collect import cell_folder, finished_results
+from .forest import forest_figure, forest_rows, read_results
 from .schema import TREATED_RECIPES, Cell, Grid
 from .status import read_status
-from .tables import COMPARISON_NOTE, grid_tables
+from .tables import COMPARISON_NOTE, grid_tables, table_captions
 
 __all__ = ["depth_panels", "write_report"]
 
@@ -41,6 +42,18 @@ def depth_panels(cells: Mapping[str, Cell], out: Path, test: str, count: int):
     return depth_panels_figure(images, gts, valid, predictions, cap=protocol.cap), shown
 
 
+def _forest(grid: Grid, out: Path):
+    """The forest plot of the grid's comparisons from its results.csv (None: nothing to compare)."""
+    if not grid.comparisons or not (out / "results.csv").is_file():
+        return None
+    rows = read_results(out)
+    several = len({c.encoder for c in grid.cells}) > 1
+    panel = [row for treated, baseline in grid.comparisons
+             for row in forest_rows(rows, treated, baseline, label_encoder=several,
+                                    group=f"{grid.method(treated).label} vs {grid.method(baseline).label}")]
+    return forest_figure(panel) if panel else None
+
+
 def write_report(grid: Grid, out: Path) -> Path:
     """``report.html``: tables, loss curves per (encoder, train), MAML vs Reptile, depth panels."""
     results = finished_results(grid, out)
@@ -52,9 +65,16 @@ def write_report(grid: Grid, out: Path) -> Path:
     if failed:
         sections.append(("Failed cells", "; ".join(f"{s['cell']}: {s['message']} (log {s['log']})" for s in failed),
                          None))
-    for entry in grid_tables(grid, out):
-        sections.append((entry.heading, f"mean ± std over seeds; {COMPARISON_NOTE}. " + " ".join(entry.summary),
-                         entry.table))
+    forest = _forest(grid, out)
+    if forest is not None:
+        sections.append(("Effects", "Each comparison's paired Δ AbsRel with its 95 % bootstrap interval, per train → "
+                         f"test pair (grey: intra-dataset). {COMPARISON_NOTE}.", forest))
+    for number, entry in enumerate(grid_tables(grid, out)):
+        absolute, change = table_captions(entry, 2 * number + 1)
+        sections.append((entry.heading, absolute.replace("**", ""), entry.table))
+        if entry.deltas.rows:
+            caption = change.replace("**", "") + " " + " ".join(entry.summary)
+            sections.append((f"{entry.heading.split(' (')[0]}: Δ", caption, entry.deltas))
     groups = list(dict.fromkeys((c.encoder, c.train) for c, _ in results))
     # One cell per method and group: the lowest seed's (cells are ordered seeds first).
     firsts = {group: {} for group in groups}

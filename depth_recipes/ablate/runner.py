@@ -23,10 +23,14 @@ __all__ = ["AblationResult", "MAX_EXIT_STATUS", "run_grid", "collect"]
 
 logger = logging.getLogger(__name__)
 MAX_EXIT_STATUS = 100
+"""The largest exit status of `depth-recipes ablate`: the number of failed cells, capped here."""
 
 
 @dataclass
 class AblationResult:
+    """What `run_grid` did: the grid's folder and every cell's `CellOutcome`; `failed` lists the failed
+    cells, and `exit_status` is their number, capped at `MAX_EXIT_STATUS`.
+    """
     out: Path
     outcomes: list[CellOutcome]
 

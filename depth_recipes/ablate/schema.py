@@ -1,7 +1,7 @@
 """The grid file: its schema (OmegaConf structured configs, as ``RecipeConfig``) and its expansion.
 
 ``GridSpec`` and its entries are what a grid file may say; OmegaConf checks the keys and their
-types, and :func:`parse_grid` turns its errors into one line naming the file, the entry and the
+types, and `parse_grid` turns its errors into one line naming the file, the entry and the
 valid keys. The expansion (methods and variants, compute matching, the cross product, explicit
 cells) then resolves every cell's config through ``create_recipe``, so a bad key, dataset or
 value is an error before anything runs.
@@ -30,6 +30,7 @@ __all__ = ["GridError", "GridSpec", "MethodSpec", "CellSpec", "CompareSpec", "Me
            "TREATED_RECIPES", "parse_grid", "load_grid"]
 
 TREATED_RECIPES = ("meta_only", "meta_init")  # the rows the paper reports as "+Meta"
+"""The recipes compared with a baseline in the tables (the paper's "+Meta" rows)."""
 
 
 class GridError(ConfigError):
@@ -75,6 +76,9 @@ class CompareSpec:
 
 @dataclass
 class GridSpec:
+    """The grid file's top-level keys, as read (names, lists and mappings); `parse_grid` checks it against
+    this structure and resolves it into a `Grid`.
+    """
     name: str | None = None
     description: str = ""
     methods: list[Any] | None = None  # names or MethodSpec mappings
@@ -149,6 +153,9 @@ class Cell:
 
 @dataclass
 class Grid:
+    """A parsed grid (`parse_grid`, `load_grid`): its methods, the cells to run, the test sets, the
+    (treated, baseline) method pairs the tables compare, and the grid file's mapping as `source`.
+    """
     name: str
     description: str
     methods: list[Method]

@@ -18,9 +18,37 @@ from .schema import Grid
 __all__ = ["read_status", "write_status", "write_grid_copy"]
 
 
+# What write_status writes per cell: a CellOutcome as a mapping.
+OUTCOME_FIELDS = {"cell": "str", "status": "str", "wall_s": "number", "log": "str", "message": "str", "host": "str"}
+STATUSES = ("finished", "skipped", "failed")
+
+
 def read_status(out: Path) -> dict[str, dict[str, Any]]:
+    """The cells' last recorded outcomes in `out/status.json`, by cell name (empty without the file),
+    checked against what `write_status` writes: else DamagedFileError naming the file and the field
+    (a record only: deleting it loses no cell)."""
+    from ..training.run_folder import DamagedFileError, check_fields
+
     path = out / "status.json"
-    return json.loads(path.read_text()) if path.is_file() else {}
+    if not path.is_file():
+        return {}
+    hint = "delete it (a record only: the cells' folders are the state) and run the grid again"
+
+    def refuse(constant: str) -> None:
+        raise DamagedFileError(f"{path} holds {constant}, which write_status never writes: {hint}")
+
+    try:
+        status = json.loads(path.read_text(), parse_constant=refuse)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise DamagedFileError(f"{path} cannot be read ({error}): {hint}") from error
+    if not isinstance(status, dict):
+        raise DamagedFileError(f"{path} does not hold a mapping of cells to outcomes: {hint}")
+    for cell, outcome in status.items():
+        check_fields(outcome, f"{path}: {cell}", OUTCOME_FIELDS, required=tuple(OUTCOME_FIELDS))
+        if outcome["status"] not in STATUSES:
+            raise DamagedFileError(f"{path}: {cell}.status is {outcome['status']!r}, not one of {', '.join(STATUSES)}: "
+                                   f"{hint}")
+    return status
 
 
 def write_status(out: Path, outcomes: Iterable[CellOutcome]) -> None:
@@ -34,4 +62,5 @@ def write_status(out: Path, outcomes: Iterable[CellOutcome]) -> None:
 
 
 def write_grid_copy(grid: Grid, out: Path) -> None:
+    """Write the grid as last run to `out/grid.yaml` (atomically)."""
     atomic_write_text(out / "grid.yaml", yaml.safe_dump(dict(grid.source), sort_keys=False))

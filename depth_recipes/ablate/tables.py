@@ -1,5 +1,5 @@
 """The grid's tables in the paper's layout (``tables.md``, report.html), and the one place where
-a method is compared with its baseline: :func:`compare_methods`."""
+a method is compared with its baseline: `compare_methods`."""
 
 from __future__ import annotations
 
@@ -11,22 +11,22 @@ from pathlib import Path
 
 from ..files import atomic_write_text
 from ..gates import GATES, constant_scores
-from ..reporting import ERROR_VARIANCE, TABLE_METRICS, Table, format_values
+from ..reporting import ERROR_VARIANCE, TABLE_METRICS, Table, delta_header, format_values
 from ..stats import PairedComparison, holm, paired_comparison
 from .collect import cell_folder, finished_results
 from .schema import Cell, Grid
 
-__all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "grid_tables", "write_tables",
-           "COMPARISON_NOTE"]
+__all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "delta_table", "grid_tables",
+           "write_tables", "COMPARISON_NOTE"]
 
 ALPHA = 0.05
 MIN_PAIRS = 3  # the fewest paired seeds a summary draws a conclusion from
 # What the Δ cells mean, for the tables' captions (it changes with compare_methods).
-COMPARISON_NOTE = ("Δ: the treated row's mean paired difference from the baseline over the seeds both ran (a seed's "
-                   "runs share initialisation and data order), in % of the baseline's mean (δ columns: in "
-                   "percentage points), with its 95 % bootstrap interval; lower is better for MAE, AbsRel, RMSE "
-                   "and Var|e|, higher for δ. * : paired t-test p < 0.05 after Holm's adjustment over every Δ "
-                   "cell of the table")
+COMPARISON_NOTE = ("Δ: the treated method's mean paired difference from its baseline over the seeds both ran "
+                   "(a seed's runs share initialisation and data order), in % of the baseline's mean (δ: in "
+                   "percentage points), with its 95 % bootstrap interval; * : paired t-test p < 0.05 after Holm's "
+                   "adjustment over the table's Δ cells")
+"""What the tables' Δ cells mean, for their captions."""
 
 Runs = Mapping[int, Mapping[str, float]]  # {seed: metrics} of one method on one (encoder, train → test)
 
@@ -58,8 +58,8 @@ class Comparison:
 
 def compare_methods(treated: Mapping[int, float], baseline: Mapping[int, float], metric: str) -> Comparison:
     """One Δ cell: ``treated`` against ``baseline`` on ``metric``, each ``{seed: value}``, paired by
-    seed (:func:`depth_recipes.stats.paired_comparison`). Every comparison in the grid's tables is
-    computed here; :func:`ablation_table` adds the Holm adjustment across its cells."""
+    seed (`depth_recipes.stats.paired_comparison`). Every comparison in the grid's tables is
+    computed here; `ablation_table` adds the Holm adjustment across its cells."""
     return Comparison(paired_comparison(treated, baseline, metric=metric))
 
 
@@ -71,10 +71,10 @@ def _with_holm(cells: list[Comparison]) -> list[Comparison]:
 def ablation_table(rows: Mapping[str, Runs], comparisons: Sequence[tuple[str, str] | tuple[str, str, str]],
                    metrics: Sequence[tuple[str, str, float]] = TABLE_METRICS,
                    constant: Mapping[str, float] | None = None) -> tuple[Table, dict[str, list[Comparison]]]:
-    """The paper's layout: a row per method, mean ± std over seeds (n: how many), and per
-    (treated, baseline[, label]) pair the treated row's paired Δ, right below the later of the
-    two rows; ``constant``'s scores (the constant prediction) as a last reference row. Returns the
-    table and its comparisons by label, Holm-adjusted across the whole table."""
+    """The paper's layout: a row per method, mean ± std over seeds (n: how many), and
+    ``constant``'s scores (the constant prediction) as a last reference row. Returns the table and,
+    per (treated, baseline[, label]) pair both of whose rows ran, the treated method's paired Δ
+    cells by label, Holm-adjusted across all of them (`delta_table` lays them out)."""
     table = Table(["method", "n", *(h for _, h, _ in metrics)])
     order = list(rows)
     placed = [(max(order.index(c[0]), order.index(c[1])), c) for c in comparisons
@@ -88,15 +88,21 @@ def ablation_table(rows: Mapping[str, Runs], comparisons: Sequence[tuple[str, st
     flat = _with_holm([c for row in cells.values() for c in row])
     for label in cells:
         cells[label], flat = flat[: len(metrics)], flat[len(metrics):]
-    for index, (method, runs) in enumerate(rows.items()):
+    for method, runs in rows.items():
         table.add(method, len(runs), *(format_values([r[k] for r in runs.values()], s) for k, _, s in metrics))
-        for _, comparison in (p for p in placed if p[0] == index):
-            label = comparison[2] if len(comparison) > 2 else f"{comparison[0]} vs {comparison[1]}"
-            table.add(f"{label}, Δ", cells[label][0].stats.n, *map(str, cells[label]))
     if constant is not None:
         table.add("constant prediction (training median)", "",
                   *(format_values([constant[k]], s) if k in constant else "" for k, _, s in metrics))
     return table, cells
+
+
+def delta_table(cells: Mapping[str, Sequence[Comparison]],
+                metrics: Sequence[tuple[str, str, float]] = TABLE_METRICS) -> Table:
+    """The Δ cells of `ablation_table`: a row per comparison (pairs: the seeds both ran)."""
+    table = Table(["comparison", "pairs", *(delta_header(k, h) for k, h, _ in metrics)])
+    for label, row in cells.items():
+        table.add(label, row[0].stats.n, *map(str, row))
+    return table
 
 
 def summarize(label: str, comparisons: Sequence[Comparison], metrics: Sequence[tuple[str, str, float]]) -> str:
@@ -125,7 +131,8 @@ class GridTable:
 
     protocol: str  # "intra" or "cross"
     heading: str
-    table: Table
+    table: Table  # mean ± std per method
+    deltas: Table  # the comparisons' paired Δ (no rows where no comparison ran)
     summary: list[str]  # one sentence per comparison, and the gates
 
 
@@ -143,7 +150,7 @@ def _gates(rows: Mapping[str, Runs], baselines: Sequence[str], protocol: str, co
 
 
 def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTable]:
-    """One :class:`GridTable` per (train → test), intra-dataset tables first; ``constants``: add
+    """One `GridTable` per (train → test), intra-dataset tables first; ``constants``: add
     the constant prediction's row and the learning gates (renders the test sets once)."""
     results = finished_results(grid, out)
     metrics = (*TABLE_METRICS, ERROR_VARIANCE) if grid.error_variance else TABLE_METRICS
@@ -177,7 +184,8 @@ def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTa
                 summary = [summarize(label, row, metrics) for label, row in cells.items()]
                 if constant is not None:
                     summary.append(_gates(rows, baselines, protocol, constant))
-                tables.append(GridTable(protocol, f"{train} → {test} ({kind})", table, [s for s in summary if s]))
+                tables.append(GridTable(protocol, f"{train} → {test} ({kind})", table, delta_table(cells, metrics),
+                                        [s for s in summary if s]))
     return sorted(tables, key=lambda t: t.protocol != "intra")
 
 
@@ -203,16 +211,28 @@ def write_tables(grid: Grid, out: Path) -> Path:
     lines = [f"# {grid.name}", ""]
     if grid.description:
         lines += [grid.description, ""]
-    lines += [f"{len(finished)} of {len(grid.cells)} cells finished; seeds {seeds}. Each row: mean ± std over "
-              f"the seeds (n: how many); δ in %. {COMPARISON_NOTE}.", ""]
+    lines += [f"{len(finished)} of {len(grid.cells)} cells finished; seeds {seeds}. MAE and RMSE in metres, δ in %; "
+              f"↓/↑: lower/higher is better. {COMPARISON_NOTE}.", ""]
     hosts = hosts_line(out, finished)
     if hosts:
         lines += [hosts, ""]
     sections = {"intra": "## Intra-dataset", "cross": "## Zero-shot cross-dataset"}
     current = None
-    for entry in grid_tables(grid, out):
+    for number, entry in enumerate(grid_tables(grid, out)):
         if sections.get(entry.protocol, entry.protocol) != current:
             current = sections.get(entry.protocol, entry.protocol)
             lines += [current, ""]
-        lines += [f"### {entry.heading}", "", entry.table.to_markdown(), "", *(f"* {s}" for s in entry.summary), ""]
+        absolute, change = table_captions(entry, 2 * number + 1)
+        lines += [f"### {entry.heading}", "", absolute, "", entry.table.to_markdown(), ""]
+        if entry.deltas.rows:
+            lines += [change, "", entry.deltas.to_markdown(), ""]
+        lines += [*(f"* {s}" for s in entry.summary), ""]
     return atomic_write_text(out / "tables.md", "\n".join(lines))
+
+
+def table_captions(entry: GridTable, number: int) -> tuple[str, str]:
+    """One-sentence captions of an entry's two tables, numbered ``number`` and ``number + 1``."""
+    pair = entry.heading.split(" (")[0]
+    return (f"**Table {number}.** {pair}: each method's mean ± std over its seeds (n).",
+            f"**Table {number + 1}.** {pair}: each comparison's paired Δ with its 95 % bootstrap interval "
+            "(* Holm-adjusted p < 0.05).")

@@ -28,6 +28,12 @@ _REGISTRY: dict[str, Callable[..., Dataset]] = {}
 
 
 def register_dataset(name: str) -> Callable[[Callable[..., Dataset]], Callable[..., Dataset]]:
+    """A decorator registering a dataset factory under `name` for `create_dataset` and configs'
+    `data.train`/`data.test`; the factory is called as `factory(split, **kwargs)`.
+
+    Raises:
+        ValueError: `name` is already registered.
+    """
     def decorate(factory: Callable[..., Dataset]) -> Callable[..., Dataset]:
         if name in _REGISTRY:
             raise ValueError(f"Dataset {name!r} is already registered")
@@ -38,6 +44,7 @@ def register_dataset(name: str) -> Callable[[Callable[..., Dataset]], Callable[.
 
 
 def list_datasets() -> list[str]:
+    """The names `create_dataset` accepts, sorted."""
     return sorted(_REGISTRY)
 
 

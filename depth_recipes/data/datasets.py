@@ -37,10 +37,12 @@ __all__ = ["DepthDataset", "FolderDataset", "SimSINDataset", "VADataset", "Hyper
            "NYUv2LabeledDataset", "NYU_INTRINSICS", "intrinsics_matrix"]
 
 NYU_INTRINSICS = (518.857901, 519.469611, 325.582449, 253.736166)  # fx, fy, cx, cy at 640 × 480
+"""NYUv2's camera intrinsics (fx, fy, cx, cy) in pixels at 640 × 480."""
 HYPERSIM_FOCAL, HYPERSIM_WIDTH = 886.81, 1024
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> Tensor:
+    """The 3 × 3 camera matrix of focal lengths `fx`, `fy` and principal point (`cx`, `cy`), in pixels."""
     return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 

@@ -18,7 +18,7 @@ class DatasetFileError(ValueError):
     """A dataset file is missing or malformed (truncated, wrong dtype, shape or content).
 
     The message names the file. Missing files and folders raise the subclass
-    :class:`DatasetFileNotFoundError`, which is also a ``FileNotFoundError``.
+    `DatasetFileNotFoundError`, which is also a ``FileNotFoundError``.
     """
 
 
@@ -27,6 +27,11 @@ class DatasetFileNotFoundError(DatasetFileError, FileNotFoundError):
 
 
 def require_file(path: str | os.PathLike, what: str = "file") -> Path:
+    """`path` as a `Path` if it is a file.
+
+    Raises:
+        DatasetFileNotFoundError: it is not (the message names it as `what`).
+    """
     path = Path(path)
     if not path.is_file():
         raise DatasetFileNotFoundError(f"Missing {what}: {path}")
@@ -34,6 +39,11 @@ def require_file(path: str | os.PathLike, what: str = "file") -> Path:
 
 
 def require_dir(path: str | os.PathLike, what: str = "folder") -> Path:
+    """`path` as a `Path` if it is a folder.
+
+    Raises:
+        DatasetFileNotFoundError: it is not (the message names it as `what`).
+    """
     path = Path(path)
     if not path.is_dir():
         raise DatasetFileNotFoundError(f"Missing {what}: {path}" + (" (a file, not a folder)" if path.exists() else ""))
@@ -122,6 +132,12 @@ def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
 
 
 def read_h5(path: str | os.PathLike, key: str = "dataset") -> np.ndarray:
+    """The array `key` of the HDF5 file `path`.
+
+    Raises:
+        DatasetFileNotFoundError: the file is missing.
+        DatasetFileError: it cannot be read or has no `key`.
+    """
     import h5py
 
     path = require_file(path, "HDF5 file")

@@ -41,6 +41,10 @@ __all__ = ["Preset", "PRESETS", "VAL_SEED_OFFSET", "SyntheticDataset", "render_v
 
 @dataclass(frozen=True)
 class Preset:
+    """The distribution of one synthetic dataset's rooms and cameras: environments and views per
+    environment, room sizes (metres), furniture count, camera pitch, roll and field of view (degrees),
+    lighting, and for test sets sensor noise and depth holes.
+    """
     environments: int
     views_per_environment: int
     room_width: tuple[float, float]  # metres, x and z extents drawn independently
@@ -66,8 +70,10 @@ PRESETS: dict[str, Preset] = {
     "nyu": Preset(60, 40, (2.5, 4.5), (2.4, 2.8), (2, 6), 5, 2, (55, 60), (0.3, 0.45), (0.7, 1.0),
                   sensor_noise=0.01, holes=True, test_only=True),
 }
+"""The synthetic stand-ins of the paper's datasets, by name (`synthetic/<name>`); `va` and `nyu` are test-only."""
 
 VAL_SEED_OFFSET = 1_000_003  # the "val" split: the test environments' indices, other rooms
+"""Added to the environment seeds of the `val` split: the test environments' indices, other rooms."""
 PATTERNS = 5  # plain, stripes, checks, wood grain, noise
 
 
@@ -91,6 +97,10 @@ class Scene:
 
 @functools.lru_cache(maxsize=4096)  # layouts are deterministic per environment: draw each once
 def make_scene(preset: Preset, environment: int, seed: int = 0, name: str = "") -> Scene:
+    """The room of environment `environment` of `preset` (its size, furniture boxes, surface colours
+    and patterns, paintings, a light), drawn deterministically from (`name`, `seed`, `environment`)
+    and cached.
+    """
     g = generator_of("scene", name, seed, environment)
     size = torch.stack([_uniform(g, *preset.room_width), _uniform(g, *preset.room_height),
                         _uniform(g, *preset.room_width)])

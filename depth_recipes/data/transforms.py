@@ -14,7 +14,7 @@ Other entries (``name``, ...) pass through. Only ``image`` is required. Random t
 its own intrinsics update, and colour statistics of its own image only. Inputs are never
 modified in place (``FineGrainedTasks`` serves the same batch at every inner step).
 
-:class:`TaskAugmentation` is the supplement's task augmentation (flips, colour jitter, mild
+`TaskAugmentation` is the supplement's task augmentation (flips, colour jitter, mild
 depth noise) for ``FineGrainedTasks(augment=...)``.
 """
 
@@ -122,6 +122,7 @@ def _left_multiply(batch: Sample, transform: Tensor) -> Sample:
 
 
 class Compose:
+    """Apply `transforms` to a sample in order."""
     def __init__(self, transforms: Sequence[Callable[[Sample], Sample]]) -> None:
         self.transforms = list(transforms)
 
@@ -178,6 +179,9 @@ def _crop(sample: Sample, top: int, left: int, h: int, w: int) -> Sample:
 
 
 class CenterCrop:
+    """Crop a sample (or batch) to `size` (an int or (height, width)) around its centre; depth, valid mask
+    and intrinsics are cropped with the image. A crop larger than the image is a `ValueError`.
+    """
     def __init__(self, size: int | tuple[int, int]) -> None:
         self.size = check_size("size", size)
 
@@ -316,7 +320,7 @@ class TaskAugmentation:
 
     Takes a collated batch (or a single item) and applies, with randomness drawn per sample:
     a horizontal flip with probability ``flip_p`` (intrinsics and pose updated per sample),
-    colour jitter (``brightness``, ``contrast``, ``saturation`` spreads; see :class:`ColorJitter`)
+    colour jitter (``brightness``, ``contrast``, ``saturation`` spreads; see `ColorJitter`)
     and multiplicative depth noise of std ``depth_noise`` on valid pixels. A zero turns that part
     off. Draws come from ``generator`` (the global RNG without one) in a fixed order: flips,
     then jitter factors, then noise.

@@ -14,6 +14,7 @@ DEFAULTS = NerfSettings()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the `depth-recipes nerf` options to `parser` (defaults from `NerfSettings`); returns it."""
     parser.add_argument("--out", required=True, help="the NeRF folder (resumes an unfinished one)")
     parser.add_argument("--scene", default=DEFAULTS.scene, help="PRESET[:ENVIRONMENT] of synthetic/ (default: "
                         f"{DEFAULTS.scene}, its first test environment)")
@@ -32,7 +33,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from .experiment import run_nerf
+    """Run `depth-recipes nerf` (one NeRF per `--depth` source, `run_nerf`) and print the variants' PSNR,
+    SSIM and depth MAE.
+
+    Returns:
+        0.
+
+    Raises:
+        ConfigError: an invalid `--device` or setting.
+    """
+    from .experiment import number, run_nerf
 
     settings = NerfSettings(scene=args.scene, train_views=args.train_views, test_views=args.test_views,
                             size=tuple(args.size), steps=args.steps, depth_weight=args.depth_weight, seed=args.seed)
@@ -42,7 +52,8 @@ def run_command(args: argparse.Namespace) -> int:
     width = max(map(len, results))
     print(f"{'variant':<{width}}  {'PSNR':>6}  {'SSIM':>6}  {'depth MAE (m)':>13}")
     for name, r in results.items():
-        print(f"{name:<{width}}  {r['psnr']:6.2f}  {r['ssim']:6.4f}  {r['depth_mae']:13.3f}")
+        print(f"{name:<{width}}  {number(r['psnr'], '6.2f'):>6}  {number(r['ssim'], '6.4f'):>6}  "
+              f"{number(r['depth_mae'], '13.3f'):>13}")
     out = Path(args.out)
     print(f"results: {out / 'results.json'}; report: {out / 'report.html'}")
     return 0

@@ -10,6 +10,7 @@ checkpoints and reuses finished ones; a folder made with another protocol is ref
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -17,7 +18,7 @@ import torch
 from ..files import atomic_write, atomic_write_text
 from ..recipes.config import ConfigError
 from .field_training import NerfSettings, evaluate_field, render_views, scene_rays, train_field
-from .supervision import DepthSource, depth_targets, parse_depth_sources, true_distance
+from .supervision import DepthSource, depth_targets, depth_weights, parse_depth_sources, true_distance
 from .variant_report import write_report
 from .views import load_views
 
@@ -28,7 +29,7 @@ def _check_config(out: Path, settings: NerfSettings) -> None:
     path = out / "config.json"
     wanted = settings.to_dict()
     if path.is_file():
-        saved = json.loads(path.read_text())
+        saved = _read_json(path)
         differ = sorted(k for k in wanted.keys() | saved.keys() if saved.get(k) != wanted.get(k))
         if differ:
             key = differ[0]
@@ -36,6 +37,53 @@ def _check_config(out: Path, settings: NerfSettings) -> None:
                              f"(see {path}): use another --out")
     else:
         atomic_write_text(path, json.dumps(wanted, indent=2) + "\n")
+
+
+# What run_nerf writes in a variant's result.json (numbers null where not finite): read back on a
+# rerun, a result that is not so is refused, naming the file and the field.
+RESULT_FIELDS = {"psnr": "number", "ssim": "number", "depth_mae": "number", "depth_rmse": "number",
+                 "depth_abs_rel": "number", "steps": "int", "train_seconds": "number", "steps_per_second": "number",
+                 "source": "str", "device": "str", "supervised_fraction": "number", "source_mae": "number",
+                 "depth_weights": "str?"}
+RESULT_REQUIRED = ("source", "psnr", "ssim", "depth_mae", "steps", "supervised_fraction")
+
+
+def _read_json(path: Path) -> dict:
+    """A JSON object the command wrote (strict JSON), or DamagedFileError naming the file."""
+    from ..training.run_folder import DamagedFileError, check_fields
+
+    def refuse(constant: str) -> None:
+        raise DamagedFileError(f"{path} holds {constant}, which its writer never writes: it was edited or damaged")
+
+    try:
+        value = json.loads(path.read_text(), parse_constant=refuse)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise DamagedFileError(f"{path} cannot be read ({error}): it is damaged; delete it, or use another "
+                               "--out") from error
+    return check_fields(value, str(path), {}, finite=False)
+
+
+def read_variant_result(path: Path) -> dict:
+    """A finished variant's result.json, checked against what `run_nerf` writes."""
+    from ..training.run_folder import check_fields
+
+    return check_fields(_read_json(path), str(path), RESULT_FIELDS, required=RESULT_REQUIRED)
+
+
+def _nulls(value):
+    """Non-finite floats as None: the command's files are strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nulls(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nulls(v) for v in value]
+    return value
+
+
+def number(value: float | None, spec: str) -> str:
+    """A result's number formatted, ``n/a`` where it was not finite (written as null)."""
+    return "n/a" if value is None else format(value, spec)
 
 
 def _describe(source: DepthSource) -> str:
@@ -57,20 +105,28 @@ def run_nerf(out: str | Path, settings: NerfSettings, depth: list[str], *, devic
     near = rays.near.reshape(len(scene.train), -1)
     far = rays.far.reshape(len(scene.train), -1)
     results, renders, supervision = {}, {}, {}
+    # Every source's targets before any variant trains: a diverged run is refused at once.
+    all_targets = {source.key: depth_targets(source, scene.train, near, far, device) for source in sources}
     for source in sources:
         folder = out / "variants" / source.key
         folder.mkdir(parents=True, exist_ok=True)
-        targets = depth_targets(source, scene.train, near, far, device)
+        targets = all_targets[source.key]
         if targets is not None:
             supervision[source.key] = (targets[0][0], targets[1][0])
         result_path, renders_path = folder / "result.json", folder / "renders.pt"
         if result_path.is_file() and renders_path.is_file():
-            result = json.loads(result_path.read_text())
+            result = read_variant_result(result_path)
             if result.get("source") != _describe(source):
                 raise ConfigError(f"{result_path} holds the variant of {result.get('source')}, "
                                   f"not {_describe(source)}: use another --out")
             log(f"{source.key}: finished earlier ({result_path})")
-            saved = torch.load(renders_path, weights_only=True)
+            try:
+                saved = torch.load(renders_path, weights_only=True)
+            except Exception as error:  # truncated, garbage: torch's messages name no file
+                from ..training.run_folder import DamagedFileError
+
+                raise DamagedFileError(f"{renders_path} cannot be read ({str(error).splitlines()[0][:120]}): it is "
+                                       f"damaged; delete {folder} to train the variant again") from error
             results[source.key], renders[source.key] = result, (saved["color"], saved["distance"])
             continue
         flat = None if targets is None else (targets[0].reshape(-1), targets[1].reshape(-1))
@@ -81,6 +137,8 @@ def run_nerf(out: str | Path, settings: NerfSettings, depth: list[str], *, devic
         result.update(steps=stats["steps"], train_seconds=stats["train_seconds"],
                       steps_per_second=stats["steps"] / max(stats["train_seconds"], 1e-9),
                       source=_describe(source), device=str(device))
+        if source.path is not None:
+            result["depth_weights"] = depth_weights(source)  # checkpoint.pt: an unfinished run's
         if targets is not None:
             distance, mask = targets
             truth = torch.stack([true_distance(v).reshape(-1) for v in scene.train])
@@ -91,12 +149,13 @@ def run_nerf(out: str | Path, settings: NerfSettings, depth: list[str], *, devic
         result["losses"] = stats["losses"]
         rendered = {"color": colors, "distance": distances}
         atomic_write(renders_path, lambda p, rendered=rendered: torch.save(rendered, p))
-        atomic_write_text(result_path, json.dumps(result, indent=2) + "\n")
-        log(f"{source.key}: psnr {result['psnr']:.2f} ssim {result['ssim']:.4f} depth_mae {result['depth_mae']:.3f} m "
-            f"({stats['steps']} steps, {stats['train_seconds']:.0f} s)")
+        result = _nulls(result)
+        atomic_write_text(result_path, json.dumps(result, indent=2, allow_nan=False) + "\n")
+        log(f"{source.key}: psnr {number(result['psnr'], '.2f')} ssim {number(result['ssim'], '.4f')} depth_mae "
+            f"{number(result['depth_mae'], '.3f')} m ({stats['steps']} steps, {stats['train_seconds']:.0f} s)")
         results[source.key], renders[source.key] = result, (colors, distances)
     summary = {k: {m: v for m, v in r.items() if m != "losses"} for k, r in results.items()}
-    atomic_write_text(out / "results.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_report(out / "report.html", scene.name, settings.to_dict(), summary, renders, scene.test,
                  (scene.train[0], supervision))
     return summary

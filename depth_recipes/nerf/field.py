@@ -17,6 +17,11 @@ __all__ = ["RadianceField"]
 
 
 class RadianceField(nn.Module):
+    """A radiance field in the scene box [`low`, `high`]: a multiresolution hash encoding (`HashEncoding`:
+    `levels` levels of `features_per_level` features, tables of 2^`log2_table_size` entries, resolutions
+    `base_resolution` … `max_resolution`) feeding a density MLP, and a colour MLP over its
+    `geometry_features` and the view direction's spherical harmonics (`hidden` units wide).
+    """
     def __init__(self, low: Tensor, high: Tensor, *, levels: int = 12, features_per_level: int = 2,
                  log2_table_size: int = 15, base_resolution: int = 16, max_resolution: int = 512,
                  hidden: int = 64, geometry_features: int = 15) -> None:

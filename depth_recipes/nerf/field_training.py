@@ -101,6 +101,9 @@ class RayBatch:
 
 
 def scene_rays(views: list[dict], low: Tensor, high: Tensor) -> RayBatch:
+    """Every pixel's ray of `views` (origins, directions, near and far bounds in the box [`low`, `high`],
+    colours), concatenated into one `RayBatch`.
+    """
     parts = []
     for view in views:
         h, w = view["image"].shape[-2:]

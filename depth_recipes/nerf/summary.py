@@ -7,7 +7,6 @@ difference and a percentile bootstrap interval over the folders (resampled with 
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 from collections.abc import Sequence
@@ -25,8 +24,20 @@ def load_results(folders: Sequence[str | os.PathLike]) -> dict[str, dict[str, di
         path = Path(folder) / "results.json"
         if not path.is_file():
             raise FileNotFoundError(f"No NeRF results at {path}")
-        loaded[Path(folder).name] = json.loads(path.read_text())
+        loaded[Path(folder).name] = _read_results(path)
     return loaded
+
+
+def _read_results(path: Path) -> dict[str, dict]:
+    """A NeRF folder's results.json as run_nerf writes it (variant → its metrics, strict JSON, numbers
+    finite or null), else DamagedFileError naming the file and the field."""
+    from ..training.run_folder import check_fields
+    from .experiment import _read_json
+
+    results = _read_json(path)
+    for variant, metrics in results.items():
+        check_fields(metrics, f"{path}: {variant}", {})
+    return results
 
 
 def paired_difference(results: dict[str, dict[str, dict]], baseline: str, treated: str, metric: str, *,

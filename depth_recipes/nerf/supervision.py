@@ -8,12 +8,14 @@ A depth model's prediction is masked (the ray gets colour loss only) where it is
 
 * not finite;
 * within 0.1 % of the model's ``min_depth`` or ``max_depth``: DepthNet's sigmoid output
-  saturates there, so the value says "at least / at most", not a depth;
+  saturates there, so the value says "at least / at most", not a depth (a ``model.factory``
+  model is checked so where it has ``min_depth`` and ``max_depth`` attributes);
 * outside the ray's [near, far] (the scene's box): no surface of the scene can be there.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,15 +23,20 @@ import torch
 from torch import Tensor
 
 from ..geometry import depth_to_distance
+from ..protocols import NonFinitePredictionError
 from ..recipes.config import ConfigError
 
 __all__ = ["DepthSource", "parse_depth_sources", "depth_targets", "true_distance", "SATURATION"]
 
 SATURATION = 1e-3
+"""Predicted depths within this fraction of the model's depth range's ends are saturated, and supervise no ray."""
 
 
 @dataclass(frozen=True)
 class DepthSource:
+    """Where a NeRF's depth supervision comes from: `key` names it in results.json (`"none"`, `"gt"`, or a
+    run folder's name), `path` is the depth model's run folder (None for none and gt).
+    """
     key: str  # results.json's key: "none", "gt", or the run folder's name
     path: Path | None = None  # the run folder of a depth model
 
@@ -46,10 +53,14 @@ def parse_depth_sources(specs: list[str]) -> list[DepthSource]:
         path = Path(spec)
         if not path.is_dir():
             raise FileNotFoundError(f"Invalid --depth {spec}: no such run folder (valid: none, gt, a run folder)")
-        if not (path / "config.yaml").is_file():
-            raise ConfigError(f"Invalid --depth {spec}: not a run folder (no config.yaml)")
-        if not any((path / name).is_file() for name in ("model.safetensors", "checkpoint.pt")):
-            raise ConfigError(f"Invalid --depth {spec}: holds neither model.safetensors nor checkpoint.pt")
+        from ..training import RunFolder
+
+        run = RunFolder(path)
+        if not run.started:
+            raise ConfigError(f"Invalid --depth {spec}: " + ("holds neither model.safetensors nor checkpoint.pt"
+                                                             if run.config.is_file() else
+                                                             "not a run folder (no config.yaml)"))
+        run.restore_config()  # a deleted config.yaml, from the config stored with the weights
         sources.append(DepthSource(path.resolve().name, path))
     keys = [s.key for s in sources]
     duplicates = sorted({k for k in keys if keys.count(k) > 1})
@@ -69,16 +80,23 @@ def true_distance(view: dict) -> Tensor:
     return depth_to_distance(view["depth"][0].float(), *_intrinsics(view))
 
 
-def predict_depth(run: Path, images: Tensor, device: torch.device) -> tuple[Tensor, float, float]:
+def predict_depth(run: Path, images: Tensor, device: torch.device) -> tuple[Tensor, float | None, float | None]:
     """A run folder's planar depth for images [V, 3, H, W] (run at its training size, resized back),
-    and its model's (min_depth, max_depth)."""
+    and its model's (min_depth, max_depth): None where an own model has no such attributes. An
+    unfinished run's latest checkpoint is used (a note on stderr says so); a model predicting
+    non-finite depth (a diverged run) is refused, as ``eval`` refuses it, instead of supervising
+    no ray."""
     import torch.nn.functional as F
 
     from ..recipes.config import load_config
     from ..training import build_model, load_weights, run_weights
 
     config = load_config(run / "config.yaml")
-    model = load_weights(build_model(config), run_weights(run)).to(device).eval()
+    weights = run_weights(run)
+    if weights.name != "model.safetensors":
+        print(f"note: {run} is unfinished: its latest checkpoint ({weights.name}) gives the depth, not final "
+              "weights", file=sys.stderr)
+    model = load_weights(build_model(config), weights).to(device).eval()
     size = tuple(config.data.size)
     with torch.no_grad():
         x = images.to(device)
@@ -87,7 +105,20 @@ def predict_depth(run: Path, images: Tensor, device: torch.device) -> tuple[Tens
         depth = model(x)
         if depth.shape[-2:] != images.shape[-2:]:
             depth = F.interpolate(depth, size=images.shape[-2:], mode="bilinear", align_corners=False)
-    return depth[:, 0].cpu().float(), float(config.model.min_depth), float(config.model.max_depth)
+    if not bool(torch.isfinite(depth).all()):
+        bad = int((~torch.isfinite(depth)).sum())
+        raise NonFinitePredictionError(f"Invalid --depth {run}: its model predicts non-finite depth ({bad} of "
+                                       f"{depth.numel()} pixels of the training views); its weights ({weights.name}) "
+                                       "hold NaN or inf (a diverged run?), so it supervises no NeRF")
+    low, high = getattr(model, "min_depth", None), getattr(model, "max_depth", None)
+    return depth[:, 0].cpu().float(), None if low is None else float(low), None if high is None else float(high)
+
+
+def depth_weights(source: DepthSource) -> str | None:
+    """The weights file a run folder's depth comes from (``model.safetensors`` or ``checkpoint.pt``)."""
+    from ..training import run_weights
+
+    return None if source.path is None else run_weights(source.path).name
 
 
 def depth_targets(source: DepthSource, views: list[dict], near: Tensor, far: Tensor,
@@ -103,7 +134,11 @@ def depth_targets(source: DepthSource, views: list[dict], near: Tensor, far: Ten
         mask = torch.stack([v["valid"][0] for v in views])
     else:
         planar, low, high = predict_depth(source.path, torch.stack([v["image"] for v in views]), device)
-        mask = torch.isfinite(planar) & (planar > low * (1 + SATURATION)) & (planar < high * (1 - SATURATION))
+        mask = torch.isfinite(planar)
+        if low is not None:
+            mask &= planar > low * (1 + SATURATION)
+        if high is not None:
+            mask &= planar < high * (1 - SATURATION)
     distance = torch.stack([depth_to_distance(planar[i], *_intrinsics(v)) for i, v in enumerate(views)])
     distance, mask = distance.reshape(len(views), -1), mask.reshape(len(views), -1)
     mask &= (distance >= near) & (distance <= far)

@@ -19,6 +19,7 @@ COLUMNS = (("psnr", "PSNR (dB) ↑", "{:.2f}"), ("ssim", "SSIM ↑", "{:.4f}"), 
            ("depth_rmse", "depth RMSE (m) ↓", "{:.3f}"), ("supervised_fraction", "rays supervised", "{:.1%}"),
            ("source_mae", "d* MAE on train views (m)", "{:.3f}"), ("steps", "steps", "{:d}"),
            ("train_seconds", "train time (s)", "{:.0f}"))
+"""The report table's columns: (results key, header, format)."""
 
 
 def _png(figure) -> str:
@@ -104,6 +105,10 @@ def write_report(path: str | Path, scene: str, settings: dict, results: dict[str
                  renders: dict[str, tuple[Tensor, Tensor]], test_views: list[dict],
                  supervision: tuple[dict, dict[str, tuple[Tensor, Tensor]]] | None = None,
                  views_shown: int = 3) -> Path:
+    """Write `report.html` at `path`: the variants' metrics table (`COLUMNS`), the settings, the depth
+    supervision of the first training view (when given), and up to `views_shown` test views rendered by
+    each variant beside the truth. Returns the path.
+    """
     parts = [f"<h1>NeRF on {html.escape(scene)}</h1>",
              "<p>Metrics on the held-out test views: PSNR and SSIM of colour, the error of rendered "
              "distance along the ray against the renderer's.</p>", _table(results),

@@ -27,6 +27,9 @@ BOX_PADDING = 0.05  # metres around the room: its walls lie inside the hash grid
 
 @dataclass
 class SceneViews:
+    """The posed views of one scene (`load_views`): its name, its box [`low`, `high`] (the room, padded),
+    and the training and test views (`render_view` items: image, depth, valid, intrinsics, pose).
+    """
     name: str  # "replica:14"
     low: Tensor  # the scene box [3]: the room, padded
     high: Tensor
@@ -57,6 +60,12 @@ def parse_scene(spec: str) -> tuple[str, int]:
 
 
 def load_views(spec: str, train_views: int, test_views: int, size: tuple[int, int]) -> SceneViews:
+    """Render the views of the scene `spec` (`PRESET[:ENVIRONMENT]`, see the module) at `size` (H, W):
+    `train_views` training views, then `test_views` test views.
+
+    Raises:
+        ConfigError: a view count is not a positive int, or `spec` is invalid.
+    """
     for name, value in (("train views", train_views), ("test views", test_views)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConfigError(f"Invalid {name}: {value!r} (a positive int)")

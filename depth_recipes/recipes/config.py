@@ -22,7 +22,10 @@ __all__ = ["ModelConfig", "DataConfig", "MetaConfig", "StageConfig", "GradAccumC
            "parse_overrides", "test_only_datasets"]
 
 PRESETS = ("paper", "authors", "bench")
+"""The names of the config presets."""
+DECODERS = ("monodepth2", "dpt")  # model.decoder: DepthNet's, or the DPT head over a timm ViT
 OPTIMIZERS = ("adamw", "adam", "sgd")
+PRECISIONS = ("fp32", "bf16", "fp16")  # fp32, or autocast to bf16 / fp16 (CUDA, with a GradScaler)
 SCHEDULES = ("constant", "cosine")
 # Evaluation caps (docs/protocols.md): Hypersim intra-dataset 20 m, everything else 10 m.
 CAPS = {"hypersim": 20.0, "synthetic/hypersim": 20.0}
@@ -34,6 +37,13 @@ class ConfigError(ValueError):
 
 @dataclass
 class ModelConfig:
+    """The network of a run: the timm encoder, its weights (`pretrained` from timm's hub, or a local
+    `pretrained_path`, `"standin"` for the cached stand-in), the output range in metres (`max_depth`
+    None: the training set's evaluation cap), the untrained network's depth (`init_depth`, None: the
+    training set's median), ConvNeXt layer scale, the decoder (`monodepth2`: `DepthNet`; `dpt`: a
+    DPT head over a timm ViT), or your own `factory` with its `factory_args`, and `torch.compile`.
+    """
+
     encoder: str = "resnet50"
     pretrained: bool = False  # timm's hub weights (not reachable on our machines)
     pretrained_path: str | None = None  # local ImageNet weights for the encoder
@@ -43,10 +53,21 @@ class ModelConfig:
     # valid depth (over at most 256 training images). The paper says nothing; ours.
     init_depth: float | None = None
     layer_scale_init: float | None = None  # timm's ls_init_value for ConvNeXts (None: timm's 1e-6)
+    decoder: str = "monodepth2"  # monodepth2 (timm features_only CNNs) or dpt (timm ViTs; docs/models.md)
+    encoder_args: dict[str, Any] = field(default_factory=dict)  # more timm.create_model kwargs (dpt)
+    # Your own model: "package.module:function" (or "path/to/file.py:function") called with
+    # factory_args, returning an nn.Module from images B×3×H×W to depth B×1×H×W in metres.
+    factory: str | None = None
+    factory_args: dict[str, Any] = field(default_factory=dict)
+    compile: bool = False  # torch.compile the network for training and evaluation (paid once per process)
 
 
 @dataclass
 class DataConfig:
+    """The datasets of a run: `train` (one name) and `test` (names), the training size [H, W], optional
+    limits on the number of items, the test split (`"val"`: the synthetic presets' validation rooms),
+    loader workers, and loader keyword arguments per dataset name (`options`).
+    """
     train: str = "synthetic/hm3d"
     test: list[str] = field(default_factory=lambda: ["synthetic/va", "synthetic/nyu"])
     size: list[int] = field(default_factory=lambda: [256, 256])
@@ -89,6 +110,10 @@ class StageConfig:
 
 @dataclass
 class GradAccumConfig:
+    """The gradient-accumulation recipe (the supplement): `setting` 1 (an accumulating first stage of
+    `epochs` epochs, then DSL) or 2 (accumulation inside DSL), `steps` batches per update, and `lr`
+    (None: 3e-4 × `steps`).
+    """
     setting: int = 1  # 1: an accumulating 5-epoch first stage, then DSL; 2: accumulation inside DSL
     steps: int = 4
     lr: float | None = None  # None: 3e-4 × steps (the supplement's 1.2e-3 for 4 steps)
@@ -97,16 +122,25 @@ class GradAccumConfig:
 
 @dataclass
 class LossConfig:
+    """The training loss: the weight of the second-order smoothness term added to the L2 loss (0: none; the
+    authors' recipe uses 0.001).
+    """
     smoothness_weight: float = 0.0  # the authors' recipe adds 0.001 × second-order smoothness
 
 
 @dataclass
 class DistributedConfig:
+    """Under torchrun: `mode` `"synced"` (DDP averages every inner step) or `"local"`."""
     mode: str = "synced"  # under torchrun: synced (DDP every inner step) or local
 
 
 @dataclass
 class RecipeConfig:
+    """A run's whole configuration, the structured config behind every recipe, preset, config.yaml and
+    `key=value` override: the recipe and preset names, seed, device, determinism, checkpointing and
+    evaluation cadence, non-finite handling, precision, and one section per concern (`model`, `data`,
+    `meta`, `pretrain`, `train`, `grad_accum`, `loss`, `distributed`).
+    """
     recipe: str = "supervised"
     preset: str = "paper"
     seed: int = 0
@@ -118,6 +152,9 @@ class RecipeConfig:
     # or "skip" the update (the meta stage: the meta-iteration) and go on.
     on_nonfinite: str = "raise"
     keep_checkpoint: bool = True  # keep checkpoint.pt (model only, no optimizer) once the run is finished
+    # Every stage's forward and loss under torch.autocast (fp32 master weights): fp32, bf16, or fp16
+    # (CUDA only, with a GradScaler). Evaluation runs in fp32.
+    precision: str = "fp32"
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     meta: MetaConfig = field(default_factory=MetaConfig)
@@ -227,7 +264,9 @@ def _check(config: RecipeConfig) -> None:
                "distributed.mode": (config.distributed.mode, ("synced", "local")),
                "data.test_split": (config.data.test_split, ("test", "val")),
                "grad_accum.setting": (config.grad_accum.setting, (1, 2)),
-               "on_nonfinite": (config.on_nonfinite, ("raise", "skip"))}
+               "on_nonfinite": (config.on_nonfinite, ("raise", "skip")),
+               "model.decoder": (config.model.decoder, DECODERS),
+               "precision": (config.precision, PRECISIONS)}
     for key, (value, valid) in choices.items():
         if value not in valid:
             raise ConfigError(f"Invalid {key}: {value!r} (valid: {', '.join(map(str, valid))})")
@@ -244,6 +283,7 @@ def _check(config: RecipeConfig) -> None:
                        "data.num_workers": config.data.num_workers, "eval_every": config.eval_every}.items():
         if value < 0:
             raise ConfigError(f"Invalid {key}: {value} (must be ≥ 0)")
+    _check_model(config.model)
     if len(config.data.size) != 2 or min(config.data.size) < 1:
         raise ConfigError(f"Invalid data.size: {config.data.size} (expected [H, W] of positive ints)")
     for key, value in {"data.train_limit": config.data.train_limit, "data.test_limit": config.data.test_limit}.items():
@@ -285,6 +325,29 @@ def _check(config: RecipeConfig) -> None:
             raise ConfigError(f"Invalid data.options.{name}: {options!r} (expected a mapping of loader options)")
 
 
+def _check_model(model: ModelConfig) -> None:
+    """The model keys that go together: a factory builds the whole model, so DepthNet's own keys are refused."""
+    if model.factory is None:
+        if model.factory_args:
+            raise ConfigError("Invalid model.factory_args: they are model.factory's arguments, and no model.factory "
+                              "is set")
+        if model.encoder_args and model.decoder != "dpt":
+            raise ConfigError("Invalid model.encoder_args: they apply to model.decoder=dpt (timm ViTs)")
+        return
+    module, colon, function = model.factory.partition(":")
+    if not colon or not module.strip() or not all(part.isidentifier() for part in function.split(".")):
+        raise ConfigError(f"Invalid model.factory: {model.factory!r} (expected 'package.module:function' or "
+                          "'path/to/file.py:function')")
+    foreign = {"model.decoder": model.decoder != "monodepth2", "model.pretrained": model.pretrained,
+               "model.pretrained_path": model.pretrained_path is not None,
+               "model.layer_scale_init": model.layer_scale_init is not None,
+               "model.encoder_args": bool(model.encoder_args)}
+    for key, given in foreign.items():
+        if given:
+            raise ConfigError(f"Invalid {key} with model.factory: the factory builds the whole model (pass what it "
+                              "needs in model.factory_args)")
+
+
 def test_only_datasets() -> set[str]:
     """The datasets with no training split (VA, and the synthetic presets that stand for test sets)."""
     from ..data.synthetic import PRESETS as SYNTHETIC
@@ -305,7 +368,8 @@ def _derive(config: RecipeConfig) -> RecipeConfig:
         config.meta.inner_lr = 5e-4 if "convnext" in config.model.encoder else 1e-3
     if config.grad_accum.lr is None:
         config.grad_accum.lr = 3e-4 * config.grad_accum.steps
-    if config.preset == "bench" and config.model.layer_scale_init is None and "convnext" in config.model.encoder:
+    if config.preset == "bench" and config.model.layer_scale_init is None and "convnext" in config.model.encoder \
+            and config.model.factory is None:
         config.model.layer_scale_init = 1.0  # timm's 1e-6 starts every block switched off
     return config
 
@@ -362,6 +426,7 @@ def flatten_overrides(tree: Mapping[str, Any], prefix: str = "") -> dict[str, An
 
 
 def config_to_yaml(config: RecipeConfig) -> str:
+    """`config` as YAML text (what a run folder's config.yaml holds; `config_from_yaml` reads it back)."""
     return OmegaConf.to_yaml(OmegaConf.structured(config))
 
 

@@ -1,7 +1,7 @@
 """The recipe registry (timm's ``_registry.py``): ``register_recipe``, ``create_recipe``, ``list_recipes``.
 
 A recipe is registered by name with a short description and its default overrides; a
-:class:`Recipe` is data (a resolved config and its stages). Nothing here trains:
+`Recipe` is data (a resolved config and its stages). Nothing here trains:
 ``depth_recipes.pipeline.run_recipe`` does, from the layer above training and evaluation.
 """
 
@@ -45,10 +45,12 @@ def register_recipe(name: str, description: str, defaults: Mapping[str, Any] | N
 
 
 def list_recipes() -> list[str]:
+    """The registered recipe names, in registration order."""
     return list(_REGISTRY)
 
 
 def recipe_description(name: str) -> str:
+    """The one-line description `name` was registered with (`depth-recipes list` prints it)."""
     return _entry(name).description
 
 

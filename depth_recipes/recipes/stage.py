@@ -36,6 +36,7 @@ STAGE_KINDS: dict[str, StageKind] = {kind.name: kind for kind in (
     # L support steps and the query step on one batch's halves
     StageKind("fomaml", "meta", lambda s: 1, lambda s: s.inner_steps + 1),
 )}
+"""The stage kinds by name: `supervised`, `reptile` and `fomaml`."""
 
 
 @dataclass(frozen=True)

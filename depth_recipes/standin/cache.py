@@ -12,6 +12,7 @@ from .settings import StandinError, StandinSettings
 __all__ = ["STANDIN", "cache_dir", "standin_path", "make_standin", "resolve_pretrained_path"]
 
 STANDIN = "standin"  # the model.pretrained_path value that means "the cached stand-in"
+"""The `model.pretrained_path` value that means "the cached stand-in"."""
 logger = logging.getLogger("depth_recipes.standin")
 
 

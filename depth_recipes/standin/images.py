@@ -14,9 +14,13 @@ from ..seeds import generator_of
 __all__ = ["SHAPES", "TEXTURES", "COLOURS", "CLASSES", "render_batch", "heldout_set"]
 
 SHAPES = ("disc", "square", "triangle", "hexagon", "star", "cross", "ring", "crescent")
+"""The object shapes of the stand-in images."""
 TEXTURES = ("plain", "dots", "rings", "zigzag")
+"""The fill textures of the stand-in images' objects."""
 COLOURS = ("warm", "cool")
+"""The colour families of the stand-in images' objects."""
 CLASSES = tuple(f"{s}/{t}/{c}" for s in SHAPES for t in TEXTURES for c in COLOURS)
+"""The classes, `shape/texture/colour`: every combination."""
 SUPERSAMPLE = 2  # drawn at 2× and area-downsampled: no texture finer than a pixel aliases
 HUES = {"warm": (-0.06, 0.15), "cool": (0.45, 0.72)}  # hue ranges (turns) of the two colour classes
 

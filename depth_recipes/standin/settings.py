@@ -14,6 +14,8 @@ __all__ = ["StandinError", "StandinSettings", "DEFAULTS", "GENERATOR_VERSION"]
 # Part of every settings hash: bump it when the images or the training loop change, so that a
 # cache made by older code is never taken for the new one.
 GENERATOR_VERSION = 1
+"""Part of every settings hash: bumped when the images or the training loop change, so an older cache
+is never taken for the new one."""
 
 
 class StandinError(ValueError):
@@ -95,3 +97,4 @@ DEFAULTS = {
     "convnext": {"steps": 600, "lr": 2e-3, "layer_scale_init": 0.1},
     "other": {"steps": 400, "lr": 2e-3},
 }
+"""The settings left at `None`, by encoder family (`convnext` or `other`)."""

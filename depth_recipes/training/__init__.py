@@ -1,13 +1,13 @@
 """Training: the runtime, the data of a run, the run folder, one runner per stage kind, the trainer.
 
-=================  ===========================================================================
-``runtime``        device, torch.distributed, seeds, progress bars
-``data``           train/test datasets of a config, the epoch order, the one ``collate``
-``run_folder``     ``RunFolder`` (config check, metrics.jsonl, checkpoint, weights, results)
-``loggers``        ``MetricsLogger``: rows to metrics.jsonl and TensorBoard
-``stages``         ``SupervisedStage``, ``ReptileStage``, ``FirstOrderMAMLStage``
-``trainer``        ``Trainer`` and ``build_model``
-=================  ===========================================================================
+| Module       | What it holds                                                               |
+|--------------|-----------------------------------------------------------------------------|
+| `runtime`    | device, torch.distributed, seeds, progress bars                             |
+| `data`       | train/test datasets of a config, the epoch order, the one `collate`         |
+| `run_folder` | `RunFolder` (config check, metrics.jsonl, checkpoint, weights, results)     |
+| `loggers`    | `MetricsLogger`: rows to metrics.jsonl and TensorBoard                      |
+| `stages`     | `SupervisedStage`, `ReptileStage`, `FirstOrderMAMLStage`                    |
+| `trainer`    | `Trainer` and `build_model`                                                 |
 
 It imports the recipes layer (configs, stages as data) and nothing that evaluates: the trainer
 takes its ``evaluate`` function as an argument.

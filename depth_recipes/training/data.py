@@ -23,6 +23,7 @@ __all__ = ["BATCH_KEYS", "collate", "create_train_dataset", "create_test_dataset
            "epoch_loader"]
 
 BATCH_KEYS = ("image", "depth", "valid", "intrinsics")  # the tensors a batch stacks (names and poses stay out)
+"""The tensors `collate` stacks into a batch (names and poses stay out)."""
 
 
 def collate(items: list[dict]) -> dict:
@@ -56,6 +57,9 @@ def _create(name: str, split: str, kwargs: dict[str, Any]) -> Dataset:
 
 
 def create_train_dataset(config: RecipeConfig) -> Dataset:
+    """The training set of `config` (`data.train`, at most `data.train_limit` items): real datasets resized
+    to `data.size`; Hypersim's train and val partitions together, as the paper trains on.
+    """
     name = config.data.train
     kwargs = _dataset_kwargs(config, name)
     if not name.startswith("synthetic/"):
@@ -68,6 +72,9 @@ def create_train_dataset(config: RecipeConfig) -> Dataset:
 
 
 def create_test_dataset(config: RecipeConfig, name: str) -> Dataset:
+    """The test set `name` of `config` (split `data.test_split`, at most `data.test_limit` items); real
+    test sets keep their native resolution (predictions are resized to the ground truth).
+    """
     # Real test sets keep their native resolution: the prediction is resized to the ground truth.
     split = config.data.test_split
     return _limit(_create(name, split, _dataset_kwargs(config, name)), config.data.test_limit)

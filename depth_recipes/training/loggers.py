@@ -13,6 +13,9 @@ logger = logging.getLogger(__name__)
 
 
 class MetricsLogger:
+    """Collects a run's metric rows: `log` keeps a row (and writes its loss to TensorBoard when installed),
+    `flush` appends the pending rows to the run's metrics.jsonl on rank 0, `close` closes TensorBoard.
+    """
     def __init__(self, run: RunFolder, *, rank: int = 0) -> None:
         self.run, self.rank = run, rank
         self._pending: list[dict] = []

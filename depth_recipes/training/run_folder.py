@@ -13,9 +13,9 @@
   of host.
 
 Every file but the two .jsonl (appended and fsynced) is written atomically
-(``depth_recipes.files``); what is read back is verified (:meth:`RunFolder.load_checkpoint`,
-:meth:`RunFolder.verify_finished`, :meth:`RunFolder.read_metrics`). One process at a time
-trains a folder (:meth:`RunFolder.lock`).
+(``depth_recipes.files``); what is read back is verified (`RunFolder.load_checkpoint`,
+`RunFolder.verify_finished`, `RunFolder.read_metrics`). One process at a time
+trains a folder (`RunFolder.lock`).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import fcntl
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 from collections.abc import Iterator
@@ -39,6 +40,8 @@ from torch import nn
 
 from ..files import atomic_write_bytes, atomic_write_text, remove_stale_temporaries
 from ..recipes.config import ConfigError, RecipeConfig, config_changes, config_from_yaml, config_to_yaml, load_config
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["RunFolder", "RunFolderError", "DamagedFileError", "WeightsFileError", "load_weights", "run_weights",
            "state_digest"]
@@ -113,7 +116,96 @@ def _append_rows(path: Path, rows: list[dict]) -> None:
             os.fsync(f.fileno())
 
 
+def _read_rows(path: Path) -> list[tuple[str, Any]]:
+    """The JSON rows of an appended .jsonl file, each with where it is (``path line N``). A torn
+    last row (a kill mid-append: no newline, and it does not parse) is left out; any other row
+    that does not parse is refused, naming the file and the line. None for a missing file."""
+    if not path.is_file():
+        return []
+    text = path.read_text()
+    lines = text.splitlines()
+    rows = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        where = f"{path} line {number}"
+        try:
+            rows.append((where, json.loads(line, parse_constant=_refuse_constant(where))))
+        except json.JSONDecodeError as error:
+            if number == len(lines) and not text.endswith("\n"):
+                break  # torn by a kill: the checkpoint's row count never included it
+            raise DamagedFileError(f"{where} is not a JSON row ({error.msg}); the file is damaged") from error
+    return rows
+
+
+def _refuse_constant(where: str) -> Any:
+    """``json.loads``'s ``parse_constant``: the writers write strict JSON, never NaN or Infinity."""
+
+    def refuse(constant: str) -> None:
+        raise DamagedFileError(f"{where} holds {constant}, which its writer never writes: it was edited or damaged")
+
+    return refuse
+
+
+def _kind_error(value: Any, kind: str) -> str | None:
+    """Why ``value`` is not of ``kind`` (``str``, ``int``, ``bool``, ``number``: finite or null;
+    a trailing ``?``: or null), or None."""
+    if kind.endswith("?"):
+        if value is None:
+            return None
+        kind = kind[:-1]
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == "str" and not isinstance(value, str):
+        return "not a string"
+    if kind == "bool" and not isinstance(value, bool):
+        return "not true or false"
+    if kind == "int" and not (number and isinstance(value, int)):
+        return "not an integer"
+    if kind == "number" and value is not None:
+        if not number:
+            return "not a number"
+        if not math.isfinite(value):
+            return "not a finite number"
+    return None
+
+
+def check_fields(row: Any, where: str, fields: dict[str, str], *, required: tuple[str, ...] = (),
+                 finite: bool = True) -> dict:
+    """``row`` as its writer writes it: a JSON object holding ``required``, each of ``fields`` of its
+    kind (see `_kind_error`), and (``finite``) no other number that is not finite; else
+    DamagedFileError naming ``where`` and the field."""
+    if not isinstance(row, dict):
+        raise DamagedFileError(f"{where} is not an object: it was edited or damaged")
+    for key in required:
+        if key not in row:
+            raise DamagedFileError(f"{where} has no {key!r}: it was edited or damaged")
+    for key, value in row.items():
+        problem = _kind_error(value, fields[key]) if key in fields else None
+        if problem is None and finite and key not in fields:
+            values = value if isinstance(value, list) else [value]
+            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+                problem = "not a finite number"
+        if problem is not None:
+            raise DamagedFileError(f"{where}: {key} is {value!r}, {problem}: it was edited or damaged")
+    return row
+
+
+# What the trainer writes in each metrics.jsonl row (an update's row has its loss too: null where
+# it was not finite) and what runtime.machine_info and the trainer write in each machine.jsonl row.
+METRICS_FIELDS = {"stage": "str", "epoch": "int", "step": "int", "loss": "number", "lr": "number",
+                  "skipped": "bool"}
+MACHINE_FIELDS = {"resumed": "bool", "time": "str", "host": "str", "cpu": "str?", "cores": "int?", "threads": "int",
+                  "device": "str", "gpu": "str?", "platform": "str", "python": "str", "torch": "str",
+                  "reptile_opt": "str"}
+
+
 class RunFolder:
+    """A run's folder and its files: config.yaml, metrics.jsonl, checkpoint.pt, model.safetensors,
+    results.json and machine.jsonl. Every write is atomic and every read verified (see the module).
+
+    Raises:
+        ConfigError: `path` is empty.
+    """
     def __init__(self, path: str | os.PathLike) -> None:
         if not os.fspath(path).strip():  # Path("") is the current directory
             raise ConfigError(f"Invalid run folder: {os.fspath(path)!r} (name a folder, e.g. --out runs/my-run)")
@@ -124,10 +216,11 @@ class RunFolder:
         self.results = self.path / "results.json"
         self.weights = self.path / "model.safetensors"
         self.machine = self.path / "machine.jsonl"
+        self._metric_rows: int | None = None  # metrics.jsonl's rows, once counted (append_metrics)
 
     @property
     def finished(self) -> bool:
-        """Whether the final files are there (:meth:`verify_finished` checks them)."""
+        """Whether the final files are there (`verify_finished` checks them)."""
         return self.results.is_file() and self.weights.is_file()
 
     @property
@@ -162,7 +255,7 @@ class RunFolder:
 
     def check_saved(self, text: str | None, config: RecipeConfig, where: Path) -> None:
         """Refuse a checkpoint or weights file whose stored config is not ``config``; one with no
-        stored config (older files) only beside a config.yaml that :meth:`check` accepted."""
+        stored config (older files) only beside a config.yaml that `check` accepted."""
         if text is None:
             if not self.config.is_file():
                 raise RunFolderError(f"{where} holds no config and {self.config} is missing: it cannot be told "
@@ -202,29 +295,26 @@ class RunFolder:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
     # ---- metrics.jsonl ------------------------------------------------------------------------
-    def read_metrics(self) -> list[dict]:
-        """The rows; a torn last row (a kill mid-append) is dropped, a bad row elsewhere refused."""
-        if not self.metrics.is_file():
-            return []
-        text = self.metrics.read_text()
-        lines = text.splitlines()
-        rows = []
-        for number, line in enumerate(lines, 1):
-            if not line.strip():
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as error:
-                if number == len(lines) and not text.endswith("\n"):
-                    break  # torn by a kill: the checkpoint's row count never included it
-                raise DamagedFileError(f"{self.metrics} line {number} is not a JSON row ({error.msg}); the file is "
-                                     "damaged") from None
-        return rows
+    def read_metrics(self, *, validate: bool = True) -> list[dict]:
+        """The rows; a torn last row (a kill mid-append) is dropped, a bad row elsewhere refused:
+        one that does not parse, or (``validate``) is not as the trainer writes it (``stage``,
+        ``epoch``, ``step``, an update's ``loss``; numbers finite or null), naming the line and field."""
+        rows = _read_rows(self.metrics)
+        self._metric_rows = len(rows)
+        if validate:  # after every row parsed: a row that is not JSON is named first
+            for where, row in rows:
+                check_fields(row, where, METRICS_FIELDS, required=("stage", "epoch", "step") + (
+                    ("loss",) if isinstance(row, dict) and row.get("stage") != "eval" else ()))
+        return [row for _, row in rows]
 
     def append_metrics(self, rows: list[dict]) -> int:
-        """Append ``rows`` durably; the rows in the file."""
+        """Append ``rows`` durably; the rows in the file (counted once, then kept up to date, so
+        a run's checkpoints do not read the whole file each time)."""
+        if self._metric_rows is None:
+            self.read_metrics(validate=False)
         _append_rows(self.metrics, rows)
-        return len(self.read_metrics())
+        self._metric_rows = (self._metric_rows or 0) + len(rows)
+        return self._metric_rows
 
     def truncate_metrics(self, lines: int) -> None:
         """Keep the first ``lines`` rows: a killed run's rows after its last checkpoint are logged
@@ -236,6 +326,7 @@ class RunFolder:
                                  "or delete the folder to train again")
         atomic_write_text(self.metrics, "".join(json.dumps(_finite(r), allow_nan=False) + "\n"
                                                 for r in rows[:lines]))
+        self._metric_rows = lines
 
     # ---- machine.jsonl ------------------------------------------------------------------------
     def record_machine(self, row: dict) -> None:
@@ -248,16 +339,9 @@ class RunFolder:
     def read_machines(self) -> list[dict]:
         """The rows of machine.jsonl, oldest first (none for a folder trained before it existed);
         a torn last row is left out, any other bad row refused, naming the file."""
-        if not self.machine.is_file():
-            return []
-        text = self.machine.read_text()
-        lines = text.splitlines()
-        if lines and not text.endswith("\n"):
-            lines.pop()  # torn by a kill mid-append; the next record_machine drops it from the file
-        try:
-            return [json.loads(line) for line in lines if line.strip()]
-        except json.JSONDecodeError as error:
-            raise DamagedFileError(f"{self.machine} cannot be read ({error.msg}); the file is damaged") from None
+        # a torn last row is dropped from the file by the next record_machine
+        rows = _read_rows(self.machine)
+        return [check_fields(row, where, MACHINE_FIELDS, required=("resumed",)) for where, row in rows]
 
     # ---- checkpoint, weights, results ---------------------------------------------------------
     def load_checkpoint(self) -> dict[str, Any] | None:
@@ -268,7 +352,7 @@ class RunFolder:
             state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
         except Exception as error:  # empty, truncated, garbage: torch's messages name no file
             raise DamagedFileError(f"{self.checkpoint} cannot be read ({_first_line(error)}): it is "
-                                 "damaged; delete it to train the run again") from None
+                                 "damaged; delete it to train the run again") from error
         if not isinstance(state, dict) or not {"model", "progress", "metrics_lines"} <= state.keys():
             raise DamagedFileError(f"{self.checkpoint} is not a checkpoint of a run; delete it or choose another --out")
         digest = state.pop("digest", None)
@@ -297,10 +381,38 @@ class RunFolder:
             weights = load_file(str(self.weights))
         except Exception as error:
             raise DamagedFileError(f"{self.weights} cannot be read ({_first_line(error)}): it is "
-                                 "damaged") from None
+                                 "damaged") from error
         if "digest" in metadata and metadata["digest"] != state_digest(weights):
             raise DamagedFileError(f"{self.weights} is damaged (its tensors do not match its digest)")
         self.check_saved(metadata.get("config"), config, self.weights)
+
+    def stored_config(self, source: Path) -> str | None:
+        """The config (YAML) stored in ``source``: the weights' metadata or the checkpoint's ``config``."""
+        if source == self.weights:
+            try:
+                with safe_open(str(source), "pt") as f:
+                    return json.loads((f.metadata() or {}).get("run", "{}")).get("config")
+            except Exception as error:
+                raise DamagedFileError(f"{source} cannot be read ({_first_line(error)}): it is damaged") from error
+        state = self.load_checkpoint() if source == self.checkpoint else None
+        return None if state is None else state.get("config")
+
+    def restore_config(self) -> Path | None:
+        """Put back a deleted config.yaml from the config stored with the run (the weights' metadata,
+        else the checkpoint's), atomically and saying so (a warning: stderr in the CLI); the file it
+        came from, None where config.yaml is there, RunFolderError saying how where none stores it."""
+        if self.config.is_file():
+            return None
+        for source in (self.weights, self.checkpoint):
+            text = self.stored_config(source) if source.is_file() else None
+            if text is not None:
+                config_from_yaml(text, str(source))  # a config that parses, or an error naming the file
+                atomic_write_text(self.config, text)
+                logger.warning("restored %s from %s (the config stored with the run)", self.config, source.name)
+                return source
+        raise RunFolderError(f"{self.config} is missing and neither {self.weights.name} nor {self.checkpoint.name} "
+                             f"stores the run's config: restore config.yaml (`depth-recipes show RECIPE` with the "
+                             "run's overrides prints it) or train the run again in another folder")
 
     def write_results(self, results: dict[str, dict[str, float]]) -> None:
         atomic_write_text(self.results, json.dumps(_finite(results), indent=2, allow_nan=False))
@@ -316,7 +428,7 @@ class RunFolder:
         try:
             results = json.loads(self.results.read_text(), parse_constant=refuse)
         except (OSError, json.JSONDecodeError) as error:
-            raise DamagedFileError(f"{self.results} cannot be read ({error}): it is damaged") from None
+            raise DamagedFileError(f"{self.results} cannot be read ({error}): it is damaged") from error
         if not isinstance(results, dict):
             raise DamagedFileError(f"{self.results} does not hold a mapping of test sets to metrics")
         for test, metrics in results.items():
@@ -332,6 +444,7 @@ class RunFolder:
         """A finished folder's weights and results checked before they are returned as ``config``'s."""
         self.verify_weights(config)
         self.read_results()
+        self.restore_config()  # a deleted config.yaml: the weights' (just checked to be ``config``)
 
 
 def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
@@ -346,17 +459,17 @@ def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
             state = torch.load(path, map_location="cpu", weights_only=True)
             state = state.get("model", state) if isinstance(state, dict) else state
     except Exception as error:  # truncated or foreign
-        raise WeightsFileError(f"Could not load weights from {path}: {str(error).splitlines()[0]}") from None
+        raise WeightsFileError(f"Could not load weights from {path}: {str(error).splitlines()[0]}") from error
     try:
         model.load_state_dict(state)
     except Exception as error:  # another encoder's weights: the model's keys and shapes differ
         encoder = getattr(model, "encoder_name", None)
         hint = (f"; built for model.encoder={encoder}, it may be another encoder's weights: pass "
                 "model.encoder=NAME (the one it was trained with)") if encoder else \
-            "; pass model.encoder=NAME (the one it was trained with)"
+            "; pass the model.factory and model.factory_args (or model.encoder) it was trained with"
         first = str(error).splitlines()
         detail = next((line.strip() for line in first[1:] if line.strip()), first[0] if first else "")
-        raise WeightsFileError(f"Could not load weights from {path} ({detail[:160]}){hint}") from None
+        raise WeightsFileError(f"Could not load weights from {path} ({detail[:160]}){hint}") from error
     return model
 
 

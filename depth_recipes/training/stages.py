@@ -1,9 +1,9 @@
 """One object per stage kind: its optimizer, its update loop and its step counts.
 
-A recipe's :class:`~depth_recipes.recipes.Stage` is data (a name, a kind, epochs, settings);
-:func:`stage_runner` gives the object that trains it: :class:`SupervisedStage` (AdamW/Adam/SGD,
-an LR schedule, gradient accumulation), :class:`ReptileStage` (``ReptileOptimizer`` over
-``FineGrainedTasks``) or :class:`FirstOrderMAMLStage` (``FirstOrderMAML`` on support/query
+A recipe's `Stage` is data (a name, a kind, epochs, settings);
+`stage_runner` gives the object that trains it: `SupervisedStage` (AdamW/Adam/SGD,
+an LR schedule, gradient accumulation), `ReptileStage` (``ReptileOptimizer`` over
+``FineGrainedTasks``) or `FirstOrderMAMLStage` (``FirstOrderMAML`` on support/query
 halves of each batch). Each yields one logged row per update attempt, with ``skipped`` true
 where ``on_nonfinite=skip`` dropped it (its batches are consumed all the same, so the trainer's
 position in the data counts rows); the trainer around them is the same for all.
@@ -32,7 +32,7 @@ from reptile_opt.func import split_support_query
 
 from ..data.transforms import TaskAugmentation
 from ..recipes.stage import Stage
-from .runtime import seed_of
+from .runtime import Precision, seed_of
 
 __all__ = ["DivergedError", "StageRunner", "SupervisedStage", "ReptileStage", "FirstOrderMAMLStage", "STAGE_RUNNERS",
            "stage_runner"]
@@ -42,10 +42,14 @@ class DivergedError(FloatingPointError):
 
 
 LossFn = Callable[[nn.Module, dict], Tensor]  # (model, batch on the CPU) -> the mean loss
+FP32 = Precision("fp32", "cpu", None)
+# fp16: a step whose scaled gradients overflow is retried at the halved scale, at most this often
+# (2⁻¹⁶ of the scale it began at) before the optimizer's non-finite policy gets it as it is.
+MAX_OVERFLOW_RETRIES = 16
 
 
 class StageRunner(ABC):
-    """Trains one :class:`Stage`: ``updates(model, batches)`` yields a row per update.
+    """Trains one `Stage`: ``updates(model, batches)`` yields a row per update.
 
     A subclass builds its optimizer (``_optimizer``, and ``scheduler``/``augment_rng`` if it has
     them) and runs its update loop (``updates``); checkpointing, DDP and the LR schedule's steps
@@ -54,8 +58,13 @@ class StageRunner(ABC):
     kind: ClassVar[str]  # a name in depth_recipes.recipes.STAGE_KINDS, whose counts it trains by
 
     def __init__(self, stage: Stage, model: nn.Module, loss: LossFn, *, updates: int, seed: int, rank: int = 0,
-                 world_size: int = 1, local_mode: bool = False, on_nonfinite: str = "raise") -> None:
+                 world_size: int = 1, local_mode: bool = False, on_nonfinite: str = "raise",
+                 precision: Precision = FP32) -> None:
         self.stage, self.loss, self.seed, self.on_nonfinite = stage, loss, seed, on_nonfinite
+        self.precision = precision
+        # fp16 scales the losses (its state is checkpointed); an overflow is retried, never an update skipped.
+        self.scaler = torch.amp.GradScaler(precision.device_type) if precision.scaled else None
+        self.overflows = 0  # fp16 steps retried at a lower scale, this process
         self.rank, self.world_size, self.local_mode = rank, world_size, local_mode
         self.model = model  # its buffers: what a skipped update puts back, with the weights
         self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
@@ -90,10 +99,12 @@ class StageRunner(ABC):
         return self.world_size > 1
 
     def state_dict(self) -> dict[str, Any]:
-        """The checkpoint's stage entries: the optimizer's versioned state, the schedule's, the augmentation RNG's."""
+        """The checkpoint's stage entries: the optimizer's versioned state, the schedule's, the augmentation
+        RNG's, the GradScaler's (fp16)."""
         return {"optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
-                "augment_rng": self.augment_rng.get_state() if self.augment_rng is not None else None}
+                "augment_rng": self.augment_rng.get_state() if self.augment_rng is not None else None,
+                "scaler": self.scaler.state_dict() if self.scaler is not None else None}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
@@ -101,6 +112,60 @@ class StageRunner(ABC):
             self.scheduler.load_state_dict(state["scheduler"])
         if self.augment_rng is not None:
             self.augment_rng.set_state(state["augment_rng"])
+        if self.scaler is not None and state.get("scaler") is not None:
+            self.scaler.load_state_dict(state["scaler"])
+
+    def forward_loss(self, model: nn.Module, batch: dict) -> Tensor:
+        """The loss of ``batch`` (forward and loss under the run's autocast; fp32 weights)."""
+        with self.precision.autocast():
+            return self.loss(model, batch)
+
+    def _backward(self, model: nn.Module, batch: dict, scale: Callable[[Tensor], Tensor]) -> Tensor:
+        """One step's attempt (see ``optimizer_step``): gradients cleared, forward, loss, backward."""
+        self.optimizer.zero_grad()
+        loss = self.forward_loss(model, batch)
+        scale(loss).backward()
+        return loss
+
+    def optimizer_step(self, attempt: Callable[[Callable[[Tensor], Tensor]], Tensor],
+                       restart: Callable[[], None] | None = None) -> Tensor:
+        """``attempt(scale)`` (the forward and backward passes, ``scale(loss).backward()``, and any
+        steps before the last: returns the loss), then ``self.optimizer.step()``.
+
+        With a GradScaler (fp16), ``scaler.step`` takes that step; when the scaled gradients of a
+        finite loss overflow it does not, and the attempt runs again at the halved scale with the
+        model's buffers put back (``restart`` resets what else the attempt counted), so an
+        overflow is never a skipped update and the stage's step counts and data position hold. A
+        non-finite loss, or an overflow still there after ``MAX_OVERFLOW_RETRIES``, is unscaled
+        and given to the optimizer as it is: the wrapper's ``on_nonfinite`` policy decides.
+        """
+        if self.scaler is None:
+            loss = attempt(lambda loss: loss)
+            self.optimizer.step()
+            return loss
+        scaler = self.scaler
+        buffers = [b.detach().clone() for b in self.model.buffers()]
+        for _ in range(MAX_OVERFLOW_RETRIES):
+            loss = attempt(scaler.scale)
+            if not bool(loss.detach().isfinite().all()):
+                break
+            scale = scaler.get_scale()
+            scaler.step(self.optimizer)
+            scaler.update()
+            if scaler.get_scale() >= scale:  # taken: the scale stays, or grows, after a step
+                return loss
+            self.overflows += 1
+            with torch.no_grad():
+                for b, saved in zip(self.model.buffers(), buffers, strict=True):
+                    b.copy_(saved)
+            if restart is not None:
+                restart()
+        else:
+            loss = attempt(scaler.scale)
+        scaler.unscale_(self.optimizer)
+        self.optimizer.step()  # the wrapper's non-finite check sees the unscaled gradients
+        scaler.update()
+        return loss
 
 
 def fused_if_supported(make: type[torch.optim.Optimizer], params: list[Tensor]) -> dict[str, bool]:
@@ -134,24 +199,36 @@ class SupervisedStage(StageRunner):
                                     module=self.model)
 
     def updates(self, model: nn.Module, batches: Iterable[dict]) -> Iterator[dict]:
-        losses: list[float] = []
         optimizer = self.optimizer
         assert isinstance(optimizer, GradientAccumulation)
+        window: list[dict] = []
+        losses: list[float] = []
+
+        def accumulate(scale: Callable[[Tensor], Tensor]) -> Tensor:
+            """The window's micro-batches, all stepped (counted) but the last."""
+            losses.clear()
+            for i, batch in enumerate(window):
+                optimizer.zero_grad()
+                with optimizer.accumulate(model):  # under DDP: one all-reduce per update
+                    loss = self.forward_loss(model, batch)
+                    scale(loss).backward()
+                losses.append(loss.item())
+                if i < len(window) - 1:
+                    optimizer.step()
+            return loss
+
         for batch in batches:
-            optimizer.zero_grad()
-            with optimizer.accumulate(model):  # under DDP: one all-reduce per update
-                loss = self.loss(model, batch)
-                loss.backward()
+            window.append(batch)
+            if len(window) < self.batches_per_update:
+                continue
             try:
-                optimizer.step()
+                self.optimizer_step(accumulate, restart=optimizer.restart_window)
             except NonFiniteError as error:
                 raise DivergedError(f"Stage {self.stage.name}: {str(error).split(': ', 1)[1]}. Lower the learning "
                                     "rate, or set on_nonfinite=skip to skip such updates") from None
-            losses.append(loss.item())
-            if len(losses) == self.batches_per_update:
-                yield {"loss": sum(losses) / len(losses), "lr": optimizer.param_groups[0]["lr"],
-                       "skipped": optimizer.last_outcome is StepOutcome.SKIPPED}
-                losses = []
+            yield {"loss": sum(losses) / len(losses), "lr": optimizer.param_groups[0]["lr"],
+                   "skipped": optimizer.last_outcome is StepOutcome.SKIPPED}
+            window = []
 
 
 class ReptileStage(StageRunner):
@@ -211,10 +288,7 @@ class ReptileStage(StageRunner):
         for batch in FineGrainedTasks(batches, settings.inner_steps, settings.mode, self.augment):
             if settings.discard_bn_stats and not losses:
                 self._iteration_buffers = [b.detach().clone() for b in self.model.buffers()]
-            optimizer.zero_grad()
-            loss = self.loss(model, batch)
-            loss.backward()
-            optimizer.step()
+            loss = self.optimizer_step(functools.partial(self._backward, model, batch))
             losses.append(loss.item())
             if optimizer.last_outcome is not StepOutcome.ACCUMULATING:  # the meta step, taken or skipped
                 yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
@@ -245,15 +319,10 @@ class FirstOrderMAMLStage(StageRunner):
             support, query = (dict(zip(keys, half, strict=True)) for half in halves)
             losses = []
             for _ in range(self.stage.settings.inner_steps):
-                self.optimizer.zero_grad()
-                loss = self.loss(model, support)
-                loss.backward()
-                self.optimizer.step()
-                losses.append(loss.item())
-            self.optimizer.zero_grad()
-            query_loss = self.loss(model, query)
-            query_loss.backward()  # ∇L_query(θ'): the first-order meta-gradient
-            self.optimizer.step()  # the (L + 1)-th step: θ ← θ⁰, then the meta step (or its skip)
+                losses.append(self.optimizer_step(functools.partial(self._backward, model, support)).item())
+            # ∇L_query(θ'), the first-order meta-gradient; the (L + 1)-th step: θ ← θ⁰, then the
+            # meta step (or its skip)
+            query_loss = self.optimizer_step(functools.partial(self._backward, model, query))
             yield {"loss": sum(losses) / len(losses), "loss_first": losses[0], "loss_last": losses[-1],
                    "query_loss": query_loss.item(),
                    "skipped": self.optimizer.last_outcome is StepOutcome.SKIPPED}
@@ -261,6 +330,7 @@ class FirstOrderMAMLStage(StageRunner):
 
 STAGE_RUNNERS: dict[str, type[StageRunner]] = {cls.kind: cls for cls in (SupervisedStage, ReptileStage,
                                                                           FirstOrderMAMLStage)}
+"""The stage runner classes by stage kind."""
 
 
 def stage_runner(stage: Stage) -> type[StageRunner]:

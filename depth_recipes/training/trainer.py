@@ -24,14 +24,25 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
+from ..dpt import DPTDepthNet
 from ..losses import DepthLoss
-from ..models import DepthNet
+from ..models import DepthNet, build_factory_model
 from ..recipes.config import ConfigError, RecipeConfig, config_to_yaml
 from ..recipes.stage import Stage
 from .data import EpochOrder, create_train_dataset, epoch_loader, median_depth
 from .loggers import MetricsLogger
 from .run_folder import DamagedFileError, RunFolder
-from .runtime import bars_disabled, init_distributed, machine_info, resolve_device, seed_everything, seed_of
+from .runtime import (
+    bars_disabled,
+    bf16_native,
+    deterministic_algorithms,
+    init_distributed,
+    machine_info,
+    resolve_device,
+    resolve_precision,
+    seed_everything,
+    seed_of,
+)
 from .stages import StageRunner, stage_runner
 
 __all__ = ["Trainer", "build_model", "Evaluate"]
@@ -40,18 +51,50 @@ logger = logging.getLogger(__name__)
 
 # (model, config, progress) -> {test dataset: metrics}: the evaluation layer's evaluate_all.
 Evaluate = Callable[..., dict[str, dict[str, float]]]
+"""The type of the evaluation function the trainer takes: (model, config, progress) → {test set: metrics}."""
 
 
-def build_model(config: RecipeConfig, init_depth: float | None = None) -> DepthNet:
-    """The run's DepthNet; ``init_depth`` (metres) overrides ``model.init_depth``."""
+def build_model(config: RecipeConfig, init_depth: float | None = None) -> nn.Module:
+    """The run's model: a DepthNet, a DPTDepthNet (``model.decoder=dpt``) or the user's own
+    (``model.factory``); ``init_depth`` (metres) overrides ``model.init_depth``. Own models get it
+    through their ``set_init_depth(depth)`` hook where they have one (docs/models.md)."""
     init_depth = config.model.init_depth if init_depth is None else init_depth
+    if config.model.factory is not None:
+        return _own_model(config, init_depth)
     try:
+        if config.model.decoder == "dpt":
+            return DPTDepthNet(config.model.encoder, img_size=tuple(config.data.size),
+                               pretrained=config.model.pretrained, pretrained_path=config.model.pretrained_path,
+                               min_depth=config.model.min_depth, max_depth=config.model.max_depth,
+                               init_depth=init_depth, layer_scale_init=config.model.layer_scale_init,
+                               encoder_args=config.model.encoder_args)
         return DepthNet(config.model.encoder, pretrained=config.model.pretrained,
                         pretrained_path=config.model.pretrained_path, min_depth=config.model.min_depth,
                         max_depth=config.model.max_depth, init_depth=init_depth,
                         layer_scale_init=config.model.layer_scale_init)
     except ValueError as error:  # an unknown encoder, a depth range that cannot hold: the config's
         raise ConfigError(f"model: {str(error).splitlines()[0]}") from None
+
+
+def _own_model(config: RecipeConfig, init_depth: float | None) -> nn.Module:
+    try:
+        model = build_factory_model(config.model.factory, config.model.factory_args)
+    except ValueError as error:  # not importable, not a Module, arguments it does not take
+        raise ConfigError(f"Invalid model.factory={config.model.factory}: {error}") from None
+    hook = getattr(model, "set_init_depth", None)
+    if init_depth is not None and callable(hook):
+        hook(float(init_depth))
+    elif config.model.init_depth is not None:  # asked for, and nothing to apply it to: refused
+        raise ConfigError(f"Invalid model.init_depth with model.factory={config.model.factory}: its model has no "
+                          "set_init_depth(depth) hook (docs/models.md, your own model)")
+    return model
+
+
+def model_key(config: RecipeConfig) -> str:
+    """The config key that names the run's model, for messages: model.factory=... or model.encoder=..."""
+    if config.model.factory is not None:
+        return f"model.factory={config.model.factory}"
+    return f"model.encoder={config.model.encoder}" + (" (model.decoder=dpt)" if config.model.decoder == "dpt" else "")
 
 
 def _position(stage: int, epoch: int = 0, update: int = 0, step: int = 0) -> dict[str, int]:
@@ -62,7 +105,7 @@ class Trainer:
     """Runs a recipe's stages into a run folder and tests the result with ``evaluate``.
 
     ``evaluate(model, config, progress=...)`` gives ``results.json`` (and the ``eval`` rows of
-    ``eval_every``); ``depth_recipes.evaluation.evaluate_all`` is what recipes use.
+    ``eval_every``); ``depth_recipes.protocols.evaluate_all`` is what recipes use (``depth_recipes.pipeline``).
     """
 
     def __init__(self, config: RecipeConfig, stages: list[Stage], out: str | os.PathLike, *,
@@ -73,6 +116,8 @@ class Trainer:
         self.device = resolve_device(config.device)
         if self.world_size > 1 and self.device.type == "cuda":
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        self.precision = resolve_precision(config.precision, self.device)  # fp16 off CUDA: refused here
+        self.compiled: nn.Module | None = None  # model.compile: the network torch.compile'd, once per process
         self.loss_fn = DepthLoss(config.loss.smoothness_weight)
         self.logger: MetricsLogger | None = None
 
@@ -86,7 +131,7 @@ class Trainer:
         return stage_runner(stage)(stage, model, self.loss, updates=updates, seed=self.config.seed, rank=self.rank,
                                    world_size=self.world_size,
                                    local_mode=self.world_size > 1 and self.config.distributed.mode == "local",
-                                   on_nonfinite=self.config.on_nonfinite)
+                                   on_nonfinite=self.config.on_nonfinite, precision=self.precision)
 
     def loader(self, dataset: Dataset, index: int, epoch: int, start: int, stop: int):
         """Batches ``start`` to ``stop`` of stage ``index``'s order in ``epoch``."""
@@ -106,10 +151,11 @@ class Trainer:
         trains a folder (its lock), and a second is refused."""
         self.run.check(self.config)
         if self.rank != 0:
-            return self._fit()
+            with deterministic_algorithms(self.config.deterministic):
+                return self._fit()
         created, self._claimed = not self.run.path.exists(), False
         try:
-            with self.run.lock():
+            with self.run.lock(), deterministic_algorithms(self.config.deterministic):
                 return self._fit()
         except BaseException:
             if created and not self._claimed and self.run.path.is_dir():  # a refused start claims nothing
@@ -139,7 +185,7 @@ class Trainer:
             self.run.check_saved(checkpoint.get("config"), self.config, self.run.checkpoint)
             if self.rank == 0 and len(self.run.read_metrics()) < checkpoint["metrics_lines"]:
                 self.run.truncate_metrics(checkpoint["metrics_lines"])  # refuses, naming the file
-        seed_everything(self.config.seed, self.config.deterministic)
+        seed_everything(self.config.seed)
         train_data = create_train_dataset(self.config) if checkpoint is None or \
             checkpoint["progress"]["stage"] < len(self.stages) else None
         start = checkpoint["progress"]["stage"] if checkpoint is not None else 0
@@ -153,8 +199,12 @@ class Trainer:
         self._dry_run(model)
         if self.rank == 0:
             self.run.write_config(self.config)
-            self.run.record_machine({**machine_info(self.device), "resumed": checkpoint is not None})
+            self.run.record_machine({**machine_info(self.device), "resumed": checkpoint is not None,
+                                     "precision": self.config.precision, "bf16_native": bf16_native(self.device),
+                                     "compile": self.config.model.compile})
         self._claimed = True
+        if self.config.model.compile:  # compiled lazily, at the first forward pass (its time is logged)
+            self.compiled = torch.compile(model)
         position = _position(0)
         if checkpoint is not None:
             model.load_state_dict(checkpoint["model"])
@@ -165,7 +215,7 @@ class Trainer:
             if self.rank == 0:
                 self.run.truncate_metrics(checkpoint["metrics_lines"])
         elif self.run.metrics.exists() and self.rank == 0:
-            self.run.metrics.unlink()  # rows of a run killed before its first checkpoint
+            self.run.truncate_metrics(0)  # rows of a run killed before its first checkpoint
         self.logger = MetricsLogger(self.run, rank=self.rank)
         try:
             for index in range(position["stage"], len(self.stages)):
@@ -176,7 +226,7 @@ class Trainer:
             raise
         self._save_checkpoint(model, _position(len(self.stages)))
         if self.rank == 0:  # the ranks hold the same weights: one evaluates and writes
-            results = self.evaluate(model, self.config, progress=self.progress)
+            results = self.evaluate(self._compiled(model), self.config, progress=self.progress)
             self.run.write_weights(model, self.config)
             self.run.write_results(results)
             if not self.config.keep_checkpoint:
@@ -191,7 +241,7 @@ class Trainer:
         if self.rank != 0:
             return
         stage_state = runner.state_dict() if runner is not None else \
-            {"optimizer": None, "scheduler": None, "augment_rng": None}
+            {"optimizer": None, "scheduler": None, "augment_rng": None, "scaler": None}
         self.run.save_checkpoint({
             "model": model.state_dict(),
             **stage_state,
@@ -221,13 +271,17 @@ class Trainer:
         model.eval()
         try:
             with torch.no_grad():
-                model(torch.zeros(1, 3, *self.config.data.size, device=self.device))
+                depth = model(torch.zeros(1, 3, *self.config.data.size, device=self.device))
         except (AssertionError, RuntimeError, ValueError) as error:
             message = str(error).splitlines()[0] if str(error) else type(error).__name__
-            raise ConfigError(f"model.encoder={self.config.model.encoder} cannot take data.size="
+            raise ConfigError(f"{model_key(self.config)} cannot take data.size="
                               f"{list(self.config.data.size)}: {message[:200]}") from None
         finally:
             model.train(was_training)
+        wanted = (1, 1, *self.config.data.size)
+        if not isinstance(depth, Tensor) or tuple(depth.shape) != wanted:  # the loss compares it to depth maps
+            got = tuple(depth.shape) if isinstance(depth, Tensor) else type(depth).__name__
+            raise ConfigError(f"{model_key(self.config)} maps a 1×3×H×W image to {got}, not depth shaped {wanted}")
 
     def _run_stage(self, index: int, model: nn.Module, dataset: Dataset, position: dict,
                    checkpoint: dict[str, Any] | None) -> None:
@@ -247,6 +301,7 @@ class Trainer:
         # Off a terminal (nohup, Slurm) tqdm hides itself: a plain line per epoch instead.
         lines = self.rank == 0 and self.progress is None and not sys.stderr.isatty()
         began, first_epoch = time.monotonic(), position["epoch"]
+        compiling = self.config.model.compile and self.rank == 0 and index == position["stage"]  # once a process
         for epoch in range(position["epoch"], stage.epochs):
             start = position["update"] if epoch == position["epoch"] else 0
             epoch_losses: list[float] = []
@@ -255,6 +310,10 @@ class Trainer:
             # A row per update attempt, skipped ones included: the position counts batches consumed.
             for update, row in enumerate(runner.updates(net, loader), start + 1):
                 runner.end_update()
+                if compiling:
+                    logger.info("%s: model.compile: the first update of stage %s took %.1f s, compiling included",
+                                self.config.recipe, stage.name, time.monotonic() - began)
+                    compiling = False
                 position = _position(index, epoch, update, position["step"] + stage.steps_per_update)
                 self.logger.log({"stage": stage.name, "epoch": epoch, "step": position["step"], **row})
                 bar.update()
@@ -274,23 +333,32 @@ class Trainer:
                             eta)
             if stage.evaluated and self.config.eval_every and (epoch + 1) % self.config.eval_every == 0:
                 self.logger.log({"stage": "eval", "epoch": epoch, "step": position["step"],
-                                 **{f"{k}/{name}": v for name, m in self.evaluate(model, self.config,
+                                 **{f"{k}/{name}": v for name, m in self.evaluate(self._compiled(model), self.config,
                                                                                   progress=False).items()
                                     for k, v in m.items()}})
                 model.train()
         bar.close()
+        if runner.overflows and self.rank == 0:
+            logger.info("%s: stage %s: %d fp16 step(s) overflowed and were retried at a lower loss scale "
+                        "(no update skipped)", self.config.recipe, stage.name, runner.overflows)
         if _skipped(runner) and self.rank == 0:
             logger.warning("%s: stage %s skipped %d of its %d updates (non-finite values; on_nonfinite=skip); "
                            "metrics.jsonl marks them \"skipped\": true", self.config.recipe, stage.name,
                            _skipped(runner), updates_per_epoch * stage.epochs)
         self._save_checkpoint(model, _position(index + 1))
 
+    def _compiled(self, model: nn.Module) -> nn.Module:
+        """The network that runs: ``model``, or its torch.compile'd form (``model.compile``)."""
+        return model if self.compiled is None else self.compiled
+
     def _wrap(self, model: nn.Module, runner: StageRunner) -> nn.Module:
-        """DDP (gradients all-reduced at every step) where the stage is synced; else the model."""
+        """DDP (gradients all-reduced at every step) where the stage is synced; else the model
+        (each compiled with ``model.compile``)."""
         if not runner.synced:
-            return model
+            return self._compiled(model)
         device_ids = [self.device.index] if self.device.type == "cuda" else None
-        return DistributedDataParallel(model, device_ids=device_ids)
+        ddp = DistributedDataParallel(model, device_ids=device_ids)
+        return torch.compile(ddp) if self.config.model.compile else ddp
 
 
 def _skipped(runner: StageRunner) -> int:

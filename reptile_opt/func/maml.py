@@ -33,6 +33,8 @@ __all__ = ["MAML", "AUTO_CHUNK_BYTES"]
 # chunk_size="auto" vectorises as many tasks as keep their adapted weights, one copy per inner
 # step and one for the query pass, within this many bytes (activations not counted).
 AUTO_CHUNK_BYTES = 64 * 2**20
+"""`chunk_size="auto"` vectorises as many tasks as keep their adapted weights (one copy per inner step
+and one for the query pass) within this many bytes; activations are not counted."""
 
 
 class MAML:

@@ -41,6 +41,12 @@ RANDOMNESS = ("error", "different", "same")
 
 
 def check_no_training_batchnorm(model: nn.Module, who: str) -> None:
+    """Refuse a model with a BatchNorm layer in training mode: vmapped per-task trajectories cannot share
+    its running statistics.
+
+    Raises:
+        ValueError: naming the layer and `who` (the caller), with the ways out.
+    """
     for name, module in model.named_modules():
         if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.training:
             raise ValueError(

@@ -69,8 +69,11 @@ from ..reptile import ReptileOptimizer
 __all__ = ["DEFAULT_INNER_STEPS", "DEFAULT_META_LR", "PREFIX", "ReptileFactory", "register"]
 
 PREFIX = "reptile_"  # of the optimizer names and of Reptile's keyword arguments
+"""The prefix of the registered optimizer names and of Reptile's keyword arguments."""
 DEFAULT_INNER_STEPS = 6  # timm's Lookahead k
+"""The default inner steps per meta-update: timm's Lookahead `k`."""
 DEFAULT_META_LR = 0.5  # timm's Lookahead alpha, the paper's β, ReptileOptimizer's default
+"""The default meta learning rate: timm's Lookahead `alpha`, the paper's β, `ReptileOptimizer`'s default."""
 
 # ReptileOptimizer's keywords but `inner`, each taken as `reptile_<keyword>`.
 _KEYWORDS = tuple(name for name in inspect.signature(ReptileOptimizer).parameters if name != "inner")
