@@ -16,6 +16,7 @@ import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -207,15 +208,15 @@ def meta_curves_figure(curves: Mapping[str, Sequence[Sequence[Mapping]]], keys: 
     return figure
 
 
-def write_html_report(path: str | Path, title: str, sections: Sequence[tuple[str, str, object]]) -> Path:
-    """A single HTML file, images inlined. ``sections``: (heading, text, content), where content is
-    a `Table`, a matplotlib figure, or None."""
+def write_html_report(path: str | Path, title: str, sections: Sequence[tuple[Any, ...]]) -> Path:
+    """A single HTML file, images inlined. ``sections``: (heading, text, content[, notes]), where
+    content is a `Table`, a matplotlib figure, or None, and notes a list of sentences shown below it."""
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}"
              "td:first-child,th:first-child{text-align:left}</style>",
              f"</head><body><h1>{html.escape(title)}</h1>"]
-    for heading, text, content in sections:
+    for heading, text, content, *notes in sections:
         parts.append(f"<h2>{html.escape(heading)}</h2>")
         if text:
             parts.append(f"<p>{html.escape(text)}</p>")
@@ -223,5 +224,7 @@ def write_html_report(path: str | Path, title: str, sections: Sequence[tuple[str
             parts.append(content.to_html())
         elif content is not None:
             parts.append(f"<img alt='{html.escape(heading)}' src='data:image/png;base64,{_png(content)}'>")
+        if notes and notes[0]:
+            parts.append("<ul>" + "".join(f"<li>{html.escape(note)}</li>" for note in notes[0]) + "</ul>")
     parts.append("</body></html>")
     return atomic_write_text(path, "\n".join(parts))

@@ -183,7 +183,10 @@ def forest_figure(panels: Sequence[ForestRow] | Mapping[str, Sequence[ForestRow]
                Line2D([], [], color=grey, marker="o", markersize=4.5, linewidth=1.6,
                       label="intra-dataset: the learning gate fails, not evidence"),
                Line2D([], [], color=red, marker="D", markersize=4.5, linewidth=0, label="the paper's Δ")]
-    figure.legend(handles=handles, loc="outside lower center", ncols=3, fontsize=8, frameon=False)
+    drawn = [row for rows in named.values() for row in rows]
+    shown = (True, any(r.muted for r in drawn), any(r.paper is not None for r in drawn))
+    handles = [handle for handle, show in zip(handles, shown, strict=True) if show]
+    figure.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize=8, frameon=False)
     return figure
 
 

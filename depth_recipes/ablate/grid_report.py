@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -59,7 +60,7 @@ def write_report(grid: Grid, out: Path) -> Path:
     results = finished_results(grid, out)
     finished = {c.name for c, _ in results}
     failed = [s for name, s in read_status(out).items() if s.get("status") == "failed" and name not in finished]
-    sections: list[tuple[str, str, object]] = [
+    sections: list[tuple[Any, ...]] = [
         ("Grid", f"{grid.description} {len(finished)} of {len(grid.cells)} cells finished; methods: "
                  f"{', '.join(m.label for m in grid.methods)}; test sets: {', '.join(grid.test)}.", None)]
     if failed:
@@ -73,8 +74,8 @@ def write_report(grid: Grid, out: Path) -> Path:
         absolute, change = table_captions(entry, 2 * number + 1)
         sections.append((entry.heading, absolute.replace("**", ""), entry.table))
         if entry.deltas.rows:
-            caption = change.replace("**", "") + " " + " ".join(entry.summary)
-            sections.append((f"{entry.heading.split(' (')[0]}: Δ", caption, entry.deltas))
+            sections.append((f"{entry.heading.split(' (')[0]}: Δ", change.replace("**", ""), entry.deltas,
+                             entry.summary))
     groups = list(dict.fromkeys((c.encoder, c.train) for c, _ in results))
     # One cell per method and group: the lowest seed's (cells are ordered seeds first).
     firsts = {group: {} for group in groups}
