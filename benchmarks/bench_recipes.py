@@ -39,6 +39,7 @@ import torch
 
 from depth_recipes.losses import DepthLoss
 from depth_recipes.models import DepthNet
+from depth_recipes.protocols import evaluate_all
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training import Trainer, build_model, collate, create_train_dataset, seed_everything
 from reptile_opt import ReptileOptimizer, functional
@@ -76,7 +77,7 @@ class StageRunner:
             raise ValueError(f"--steps must be a multiple of {self.stage.steps_per_update}")
         self.updates = steps // self.stage.steps_per_update
         self.batches = self.updates * self.stage.batches_per_update
-        self.trainer = Trainer(self.config, stages, out, progress=False)
+        self.trainer = Trainer(self.config, stages, out, evaluate=evaluate_all, progress=False)
         seed_everything(self.config.seed)  # as Trainer.fit does (inside deterministic_algorithms)
         self.model = build_model(self.config).to(self.trainer.device)
         self.dataset = create_train_dataset(self.config)

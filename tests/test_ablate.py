@@ -157,9 +157,9 @@ def test_grid_errors_name_the_problem(change, message):
 def test_example_grids_parse():
     grids = {path.stem: load_grid(path) for path in sorted((ROOT / "examples" / "grids").glob("*.yaml"))}
     assert set(grids) >= {"table1_meta_only", "tables23_meta_init", "supplement_baselines", "fig4_maml_vs_reptile"}
-    for name, grid in grids.items():  # every table with +Meta has the compute-matched DSL beside it
+    for name, grid in grids.items():  # every table of +Meta against DSL has the compute-matched DSL beside it
         recipes = {m.recipe for m in grid.methods}
-        if recipes & {"meta_only", "meta_init"} and "fig4" not in name:
+        if recipes & {"meta_only", "meta_init"} and "fig4" not in name and "precision" not in name:
             assert any(m.match for m in grid.methods), name
     baselines = {m.id for m in grids["supplement_baselines"].methods}
     assert {"grad_accum-s1_4", "grad_accum-s2_4", "grad_accum-s1_8", "grad_accum-s2_8"} <= baselines

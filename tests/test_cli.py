@@ -93,7 +93,7 @@ def test_eval_run_folder_and_weights_file(run_dir, capsys):
     nyu = json.loads(capsys.readouterr().out)["synthetic/nyu"]
     assert nyu["protocol"] == "cross" and 0 <= nyu["delta1"] <= 1
     assert main(["eval", str(run_dir), "--data", "synthetic/va"]) == 0
-    assert "| MAE | AbsRel | RMSE |" in capsys.readouterr().out
+    assert "| MAE (m) ↓ | AbsRel ↓ | RMSE (m) ↓ |" in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -127,14 +127,14 @@ def test_demo_writes_tables_and_a_self_contained_report(tmp_path):
     summary = run_demo(tmp_path, overrides=tiny, panels=2)
     for test in ("synthetic/va", "synthetic/nyu"):
         assert f"synthetic/replica → {test}" in summary
-    assert "+Meta (meta_init) vs DSL, compute-matched, Δ" in summary
+    assert "| +Meta (meta_init) vs DSL, compute-matched | 1 |" in summary  # the Δ table, one pair
     assert "constant prediction (training median)" in summary and "Learning gate" in summary
     assert "one run per method on " in summary and ", 1 thread per run." in summary  # the host it ran on
     assert "The meta stage acted" in summary and "**Verdict**: Against the compute-matched DSL" in summary
     assert (tmp_path / "tables.md").read_text().strip() == summary.strip()
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 3 and "<table>" in html and "http" not in html  # curves, 2 panels
-    assert "+Meta (meta_init) vs DSL, Δ" in html and "Depth on synthetic/nyu" in html
+    assert "<td>+Meta (meta_init) vs DSL</td>" in html and "<th>ΔAbsRel (%) ↓</th>" in html and "Depth on synthetic/nyu" in html
     cells = {p.name.split("__")[0]: p for p in (tmp_path / "cells").iterdir()}
     assert set(cells) == {"supervised", "supervised_matched", "meta_init"}
     matched = json.loads((cells["supervised_matched"] / "results.json").read_text())
