@@ -134,7 +134,8 @@ def test_demo_writes_tables_and_a_self_contained_report(tmp_path):
     assert (tmp_path / "tables.md").read_text().strip() == summary.strip()
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 3 and "<table>" in html and "http" not in html  # curves, 2 panels
-    assert "<td>+Meta (meta_init) vs DSL</td>" in html and "<th>ΔAbsRel (%) ↓</th>" in html and "Depth on synthetic/nyu" in html
+    assert "<td>+Meta (meta_init) vs DSL</td>" in html and "<th>ΔAbsRel (%) ↓</th>" in html
+    assert "Depth on synthetic/nyu" in html
     cells = {p.name.split("__")[0]: p for p in (tmp_path / "cells").iterdir()}
     assert set(cells) == {"supervised", "supervised_matched", "meta_init"}
     matched = json.loads((cells["supervised_matched"] / "results.json").read_text())
