@@ -19,11 +19,11 @@ lint: $(STAMP)
 # Two workers (pytest-xdist), a test module to a worker: module fixtures are built once, and the
 # tests that start process groups meet through their own files, so they do not collide on ports.
 test: lint
-	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q -n 2 --dist loadscope
+	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q -n 2 --dist loadgroup
 
 # The development loop: everything but the tests marked slow (real training runs, subprocesses).
 test-fast: lint
-	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q -n 2 --dist loadscope -m "not slow"
+	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -q -n 2 --dist loadgroup -m "not slow"
 
 # The site (mkdocs.yml) into build/site; warnings are errors. The build reads local files only.
 docs: $(STAMP)

@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 import shutil
@@ -18,21 +19,27 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """``tiny_run(recipe, **overrides)``: the folder of that tiny run (tests/tiny.py), trained once
-    per session and shared: a test may read it, never change it (``tiny_run_copy`` for that)."""
+    per test session and shared, by pytest-xdist's workers too (the first to ask trains it under a
+    file lock): a test may read it, never change it (``tiny_run_copy`` for that)."""
+    from filelock import FileLock
+
     from depth_recipes.pipeline import run_recipe
     from depth_recipes.recipes import create_recipe
 
     from .tiny import TINY
 
-    folders = {}
+    # xdist gives each worker its own basetemp under one session folder; alone, basetemp is that folder
+    shared = tmp_path_factory.getbasetemp()
+    shared = shared.parent if os.environ.get("PYTEST_XDIST_WORKER") else shared
 
     def get(recipe: str, **overrides):
-        key = (recipe, json.dumps(overrides, sort_keys=True))
-        if key not in folders:
-            folder = tmp_path_factory.mktemp(recipe) / "run"
-            run_recipe(create_recipe(recipe, overrides={**TINY, **overrides}), folder, progress=False)
-            folders[key] = folder
-        return folders[key]
+        key = hashlib.sha256(json.dumps([recipe, overrides], sort_keys=True).encode()).hexdigest()[:12]
+        folder = shared / "tiny_runs" / f"{recipe}-{key}"
+        folder.parent.mkdir(exist_ok=True)
+        with FileLock(str(folder) + ".lock"):
+            if not (folder / "results.json").is_file():
+                run_recipe(create_recipe(recipe, overrides={**TINY, **overrides}), folder, progress=False)
+        return folder
 
     return get
 

@@ -37,6 +37,8 @@ from depth_recipes.recipes import compute_matched_overrides, create_recipe
 from depth_recipes.recipes.config import config_to_yaml
 from depth_recipes.training.runtime import machine_info
 
+pytestmark = pytest.mark.xdist_group("ablate")  # its module fixture is built once: one worker runs it
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
     "data.size": [32, 32],
@@ -203,6 +205,7 @@ FAILING = {"recipe": "supervised", "seed": 7, "overrides": {"data.train_limit": 
 # A cell that waits past STUB_WAIT_S says so in its log and fails: a hang guard, not a timing.
 STUB = """
 import fcntl, json, os, pathlib, sys, time
+
 spec, config_yaml = json.loads(sys.argv[1]), sys.argv[2]
 folder = pathlib.Path(spec["folder"])
 print("stub cell", folder.name, "GPU", os.environ.get("CUDA_VISIBLE_DEVICES"), flush=True)

@@ -31,6 +31,7 @@ PACKAGES = ("reptile_opt", "depth_recipes")
 
 pytestmark = [
     pytest.mark.slow,
+    pytest.mark.xdist_group("api_reference"),  # the site is built once: one worker runs it
     pytest.mark.skipif(
         importlib.util.find_spec("mkdocs") is None or importlib.util.find_spec("mkdocstrings_handlers") is None,
         reason="mkdocs and mkdocstrings[python] are not installed (the [docs] extra: pip install -e '.[docs]')"),

@@ -15,6 +15,8 @@ from depth_recipes.demo import _gate_line, run_demo
 
 from .tiny import TINY
 
+pytestmark = pytest.mark.xdist_group("cli")  # its module fixture is built once: one worker runs it
+
 TINY_ARGS = ["model.encoder=test_resnet", "data.train=synthetic/replica", "data.test=[synthetic/va]",
              "data.size=[32,32]", "device=cpu",
              "data.options={synthetic/replica: {environments: 3, views_per_environment: 8}, "
@@ -89,7 +91,8 @@ def test_eval_run_folder_and_weights_file(run_dir, capsys):
     from_folder = json.loads(capsys.readouterr().out)
     assert from_folder == json.loads((run_dir / "results.json").read_text())
     weights = run_dir / "model.safetensors"
-    assert main(["eval", str(weights), "--data", "synthetic/nyu", "--json", *TINY_ARGS]) == 0
+    nyu_options = "data.options={synthetic/nyu: {environments: 2, views_per_environment: 3}}"
+    assert main(["eval", str(weights), "--data", "synthetic/nyu", "--json", *TINY_ARGS, nyu_options]) == 0
     nyu = json.loads(capsys.readouterr().out)["synthetic/nyu"]
     assert nyu["protocol"] == "cross" and 0 <= nyu["delta1"] <= 1
     assert main(["eval", str(run_dir), "--data", "synthetic/va"]) == 0

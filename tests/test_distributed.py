@@ -21,6 +21,8 @@ import reptile_opt
 from reptile_opt import FineGrainedTasks, ReptileOptimizer
 from reptile_opt.functional import reptile_update
 
+pytestmark = pytest.mark.xdist_group("distributed")  # its module fixture is built once: one worker runs it
+
 WORLD, STEPS, BATCH = 2, 3, 2
 
 

@@ -24,6 +24,8 @@ from depth_recipes.training.stages import DivergedError
 
 from .tiny import TINY
 
+pytestmark = pytest.mark.xdist_group("faults")  # its module fixture is built once: one worker runs it
+
 SMALL = {**TINY, "data.train_limit": 8, "data.test_limit": 2}
 ARGS = [f"{k}={json.dumps(v)}" for k, v in SMALL.items()]
 

@@ -22,6 +22,8 @@ from torch.optim.lr_scheduler import LambdaLR
 from reptile_opt import ReptileOptimizer
 from reptile_opt.integrations.transformers import ReptileCallback
 
+pytestmark = pytest.mark.xdist_group("hf_trainer")  # its module fixture is built once: one worker runs it
+
 mse = torch.nn.functional.mse_loss
 INNER_STEPS = 3
 BATCH = 4

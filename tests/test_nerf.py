@@ -32,6 +32,8 @@ from depth_recipes.nerf import (
 )
 from depth_recipes.nerf import supervision as supervision_module
 
+pytestmark = pytest.mark.xdist_group("nerf")  # its module fixture is built once: one worker runs it
+
 TINY = dict(size=(12, 12), train_views=3, test_views=1, rays_per_step=64, samples=12, levels=4, log2_table_size=10,
             max_resolution=64, hidden=16)
 

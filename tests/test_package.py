@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.xdist_group("package")  # its module fixture is built once: one worker runs it
+
 ROOT = Path(__file__).resolve().parents[1]
 
 pytest.importorskip("build")
