@@ -182,8 +182,9 @@ def test_testing_does_not_touch_training(tiny_run, tmp_path):
     # Grids share cells whose configs differ only in their test sets (bench_baselines copies
     # Tables 2-3's); that is sound only if building and scoring other test sets, at the end or
     # during training, leaves the trained weights alone.
-    run("meta_init", tmp_path / "more", eval_every=1, **{"data.test": ["synthetic/nyu", "synthetic/va"], "data.options": {
-        **TINY["data.options"], "synthetic/nyu": {"environments": 2, "views_per_environment": 3}}})
+    options = {**TINY["data.options"], "synthetic/nyu": {"environments": 2, "views_per_environment": 3}}
+    run("meta_init", tmp_path / "more", eval_every=1, **{"data.test": ["synthetic/nyu", "synthetic/va"],
+                                                         "data.options": options})
     assert any(r["stage"] == "eval" for r in RunFolder(tmp_path / "more").read_metrics())
     assert same_weights(tiny_run("meta_init"), tmp_path / "more")
 
