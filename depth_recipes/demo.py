@@ -162,11 +162,11 @@ def run_demo(out: str | Path = "runs/demo", *, overrides: dict | None = None, pa
         panel_sections.append((f"Depth on {test}", f"predictions {shown}; depth and |error| in metres", figure))
     write_html_report(out / "report.html", "reptile-opt demo: meta-initialization vs DSL", [
         ("Setup", header, None),
+        ("Verdict", f"{verdict} {gate} {activity}", None),
         *[section for heading, table, change in tables for section in (
             (heading, "one run per method; ↓/↑: lower/higher is better", table),
             (f"{heading.split(' (')[0]}: Δ", "+Meta's change against each row, in % of it (δ: percentage points); "
              "a single seed has no interval", change))],
-        ("Verdict", f"{verdict} {gate} {activity}", None),
         ("Training loss", "meta stage: mean loss of the L inner steps per meta-iteration; DSL and the compute-matched "
          "DSL share seed and data order, so their curves start together and part as DSL's shorter cosine "
          "schedule decays sooner (dashed: the later-drawn run)",
