@@ -9,12 +9,14 @@ fsynced too so the rename survives a power loss.
 from __future__ import annotations
 
 import errno
+import math
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_write_bytes", "remove_stale_temporaries"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_write_bytes", "remove_stale_temporaries", "finite_or_null"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
@@ -96,3 +98,15 @@ def _fsync_folder(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def finite_or_null(value: Any) -> Any:
+    """``value`` with every non-finite float (in nested dicts, lists, tuples) as None: the files
+    this package writes are strict JSON, which has no NaN or Infinity."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value

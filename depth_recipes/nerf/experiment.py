@@ -10,12 +10,11 @@ checkpoints and reuses finished ones; a folder made with another protocol is ref
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import torch
 
-from ..files import atomic_write, atomic_write_text
+from ..files import atomic_write, atomic_write_text, finite_or_null
 from ..recipes.config import ConfigError
 from .field_training import NerfSettings, evaluate_field, render_views, scene_rays, train_field
 from .supervision import DepthSource, depth_targets, depth_weights, parse_depth_sources, true_distance
@@ -68,17 +67,6 @@ def read_variant_result(path: Path) -> dict:
     from ..training.run_folder import check_fields
 
     return check_fields(_read_json(path), str(path), RESULT_FIELDS, required=RESULT_REQUIRED)
-
-
-def _nulls(value):
-    """Non-finite floats as None: the command's files are strict JSON."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _nulls(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_nulls(v) for v in value]
-    return value
 
 
 def number(value: float | None, spec: str) -> str:
@@ -149,7 +137,7 @@ def run_nerf(out: str | Path, settings: NerfSettings, depth: list[str], *, devic
         result["losses"] = stats["losses"]
         rendered = {"color": colors, "distance": distances}
         atomic_write(renders_path, lambda p, rendered=rendered: torch.save(rendered, p))
-        result = _nulls(result)
+        result = finite_or_null(result)
         atomic_write_text(result_path, json.dumps(result, indent=2, allow_nan=False) + "\n")
         log(f"{source.key}: psnr {number(result['psnr'], '.2f')} ssim {number(result['ssim'], '.4f')} depth_mae "
             f"{number(result['depth_mae'], '.3f')} m ({stats['steps']} steps, {stats['train_seconds']:.0f} s)")

@@ -38,7 +38,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save as save_safetensors
 from torch import nn
 
-from ..files import atomic_write_bytes, atomic_write_text, remove_stale_temporaries
+from ..files import atomic_write_bytes, atomic_write_text, finite_or_null, remove_stale_temporaries
 from ..recipes.config import ConfigError, RecipeConfig, config_changes, config_from_yaml, config_to_yaml, load_config
 
 logger = logging.getLogger(__name__)
@@ -91,17 +91,6 @@ def state_digest(state: Any) -> str:
     return digest.hexdigest()
 
 
-def _finite(value: Any) -> Any:
-    """A row's non-finite floats as None: strict JSON has no NaN or Infinity."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
-
 def _first_line(error: BaseException) -> str:
     lines = str(error).splitlines()
     return (lines[0] if lines else type(error).__name__)[:120]
@@ -111,7 +100,7 @@ def _append_rows(path: Path, rows: list[dict]) -> None:
     """Append JSON rows (strict JSON: a non-finite value as null) and fsync them."""
     if rows:
         with open(path, "a") as f:
-            f.writelines(json.dumps(_finite(r), allow_nan=False) + "\n" for r in rows)
+            f.writelines(json.dumps(finite_or_null(r), allow_nan=False) + "\n" for r in rows)
             f.flush()
             os.fsync(f.fileno())
 
@@ -324,7 +313,7 @@ class RunFolder:
             raise RunFolderError(f"{self.metrics} holds {len(rows)} rows, but {self.checkpoint.name} was written "
                                  f"after {lines}: rows were lost (the file was shortened or deleted); restore it, "
                                  "or delete the folder to train again")
-        atomic_write_text(self.metrics, "".join(json.dumps(_finite(r), allow_nan=False) + "\n"
+        atomic_write_text(self.metrics, "".join(json.dumps(finite_or_null(r), allow_nan=False) + "\n"
                                                 for r in rows[:lines]))
         self._metric_rows = lines
 
@@ -415,7 +404,7 @@ class RunFolder:
                              "run's overrides prints it) or train the run again in another folder")
 
     def write_results(self, results: dict[str, dict[str, float]]) -> None:
-        atomic_write_text(self.results, json.dumps(_finite(results), indent=2, allow_nan=False))
+        atomic_write_text(self.results, json.dumps(finite_or_null(results), indent=2, allow_nan=False))
 
     def read_results(self) -> dict[str, dict[str, float]]:
         """results.json as ``write_results`` writes it: test set → metric → a finite number (null,
