@@ -5,10 +5,6 @@ steps, and a tiny meta_init run through the CLI that resumes bit-identical after
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -22,7 +18,7 @@ from depth_recipes.models import disp_to_depth
 from depth_recipes.recipes import ConfigError, create_recipe
 from depth_recipes.training import RunFolder, build_model, load_weights
 
-from .test_own_model import KILL_SCRIPT
+from .test_own_model import cli_args, kill_and_rerun
 from .tiny import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,21 +160,7 @@ def test_a_cnn_with_dpt_or_a_bad_size_is_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_dpt_meta_init_run_evaluates_and_resumes_bit_identical_after_sigkill(tmp_path, capsys):
-    script = tmp_path / "run.py"
-    script.write_text(KILL_SCRIPT)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    args = [f"{k}={json.dumps(v)}" for k, v in {**TINY, **DPT, "checkpoint_every": 2}.items()]
-
-    def run(mode: str, out: Path) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, str(script), mode, "run", "meta_init", "--out", str(out), *args],
-                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-
-    reference, killed = tmp_path / "reference", tmp_path / "killed"
-    assert run("plain", reference).returncode == 0
-    done = run("kill", killed)
-    assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
-    assert not RunFolder(killed).finished
-    assert run("plain", killed).returncode == 0
+    reference, killed = kill_and_rerun(tmp_path, cli_args({**TINY, **DPT, "checkpoint_every": 2}))
     first, second = load_file(reference / "model.safetensors"), load_file(killed / "model.safetensors")
     assert first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
     assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()

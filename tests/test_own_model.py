@@ -107,14 +107,12 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
-@pytest.mark.slow
-def test_a_factory_run_through_the_cli_resumes_bit_identical_after_sigkill(tmp_path):
-    """The CLI as a script (its sys.path lacks the repository: `examples` is found from the working
-    directory), killed inside the meta stage, then the same command again."""
+def kill_and_rerun(tmp_path: Path, args: list[str]) -> tuple[Path, Path]:
+    """``depth-recipes run meta_init ARGS`` (as a script, from the repository) into a reference
+    folder, and into a second one killed inside the meta stage and then run again: both folders."""
     script = tmp_path / "run.py"
     script.write_text(KILL_SCRIPT)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    args = cli_args({**TINY, **FACTORY, "checkpoint_every": 2})
 
     def run(mode: str, out: Path) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, str(script), mode, "run", "meta_init", "--out", str(out), *args],
@@ -126,6 +124,14 @@ def test_a_factory_run_through_the_cli_resumes_bit_identical_after_sigkill(tmp_p
     assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
     assert not RunFolder(killed).finished
     assert run("plain", killed).returncode == 0
+    return reference, killed
+
+
+@pytest.mark.slow
+def test_a_factory_run_through_the_cli_resumes_bit_identical_after_sigkill(tmp_path):
+    """The CLI as a script (its sys.path lacks the repository: `examples` is found from the working
+    directory), killed inside the meta stage, then the same command again."""
+    reference, killed = kill_and_rerun(tmp_path, cli_args({**TINY, **FACTORY, "checkpoint_every": 2}))
     assert same_weights(reference, killed)
     assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()
     assert RunFolder(killed).read_results() == RunFolder(reference).read_results()
