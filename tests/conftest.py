@@ -16,6 +16,20 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 torch.set_num_threads(1)
 
 
+def pytest_collection_modifyitems(items):
+    """The slow tests that no module fixture ties to its module's worker go first: pytest-xdist
+    hands out the groups, then the single tests, in this order, and a long test handed out last
+    is a tail that one worker runs while the other idles (longest first, the classic schedule)."""
+
+    def first(item) -> bool:
+        marks = getattr(item.module, "pytestmark", [])
+        tied = any(m.name == "xdist_group" for m in (marks if isinstance(marks, list) else [marks]))
+        own_group = any(m.name == "xdist_group" for m in item.own_markers)
+        return bool(item.get_closest_marker("slow")) and (not tied or own_group)
+
+    items.sort(key=lambda item: not first(item))
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """``tiny_run(recipe, **overrides)``: the folder of that tiny run (tests/tiny.py), trained once

@@ -3,8 +3,8 @@
 and the outputs (results.csv, tables.md, report.html).
 
 Scheduling, failures and resuming run on a stubbed cell command (a script that writes a finished
-folder in a fraction of a second, or fails); one real grid (ResNet-18 at 32 × 32 on 16 images,
-a few seconds a cell, most of it the cell process's imports) runs end to end."""
+folder in a fraction of a second, or fails); one real grid (timm's 0.4M-parameter test_resnet at
+32 × 32 on 16 images, a few seconds a cell, most of it the cell process's imports) runs end to end."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ TINY = {
 
 
 def tiny_grid(**extra) -> dict:
-    return {"name": "tiny", "methods": ["supervised", "meta_init"], "encoders": ["resnet18"],
+    return {"name": "tiny", "methods": ["supervised", "meta_init"], "encoders": ["test_resnet"],
             "train": ["synthetic/replica"], "test": ["synthetic/replica", "synthetic/va"], "seeds": [0, 1],
             "overrides": TINY, **extra}
 
@@ -325,7 +325,7 @@ def test_local_backend_runs_workers_cells_at_once_and_reports_each(stub, stub_sy
 
 def test_a_failing_stub_cell_is_reported_with_its_last_log_line_then_rerun(stub, tmp_path):
     grid = parse_grid(tiny_grid(cells=[FAILING]))
-    failed = "supervised__resnet18__synthetic-replica__seed7"
+    failed = "supervised__test_resnet__synthetic-replica__seed7"
     first = run_grid(grid, tmp_path, workers=2, threads=1, log=lambda _: None, report_html=False, command=stub)
     assert [o.cell for o in first.failed] == [failed] and first.exit_status == 1
     outcome = first.failed[0]
@@ -419,7 +419,7 @@ def ran(tmp_path_factory):
 @pytest.mark.slow
 def test_a_failing_cell_is_reported_and_the_rest_finish(ran):
     out, grid, first, lines, *_ = ran
-    failed = "supervised__resnet18__synthetic-replica__seed7"
+    failed = "supervised__test_resnet__synthetic-replica__seed7"
     assert [o.cell for o in first.failed] == [failed] and first.exit_status == 1
     assert sorted(o.cell for o in first.outcomes if o.status == "finished") == sorted(
         c.name for c in grid.cells if c.name != failed)
@@ -483,8 +483,8 @@ def test_report_html_is_self_contained(ran):
     text = (ran[0] / "report.html").read_text()
     assert text.count("src='data:image/png;base64,") >= 3  # the effects' forest plot, loss curves, depth panels
     assert "<h2>Effects</h2>" in text and "<th>ΔAbsRel (%) ↓</th>" in text
-    assert "Training loss: resnet18 on synthetic/replica" in text
-    assert "Depth on synthetic/va: resnet18 trained on synthetic/replica" in text
+    assert "Training loss: test_resnet on synthetic/replica" in text
+    assert "Depth on synthetic/va: test_resnet trained on synthetic/replica" in text
     assert "<th>AbsRel ↓</th>" in text and "Failed cells" in text and "seed7" in text
     assert "http://" not in text and "https://" not in text
 
@@ -520,6 +520,7 @@ def _lock_free(folder: Path) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("driver")  # a group of its own (it needs no module fixture): the other worker may take it
 def test_sigkill_of_the_driver_loses_no_finished_work(tmp_path):
     """Kill -9 the driver while its second cell trains: the cell process dies with it, and the
     rerun skips the finished cell and resumes the other from its checkpoint."""
@@ -528,8 +529,9 @@ def test_sigkill_of_the_driver_loses_no_finished_work(tmp_path):
     grid_file = tmp_path / "grid.yaml"
     grid_file.write_text(yaml.safe_dump(grid))
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "depth_recipes", "ablate", str(grid_file), "--out", str(out), "--workers", "1"]
-    first, second = (out / "cells" / f"{r}__resnet18__synthetic-replica__seed0" for r in ("supervised", "meta_init"))
+    command = [sys.executable, "-m", "depth_recipes", "ablate", str(grid_file), "--out", str(out), "--workers", "1",
+               "--threads", "1"]  # not the default two threads beside the other test worker
+    first, second = (out / "cells" / f"{r}__test_resnet__synthetic-replica__seed0" for r in ("supervised", "meta_init"))
     driver = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 900  # a guard against a hang, not a timing: shared CPUs are slow
     while not (second / "checkpoint.pt").is_file():
@@ -553,6 +555,7 @@ def test_sigkill_of_the_driver_loses_no_finished_work(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # a group of its own, as above
 def test_ray_backend(tmp_path, monkeypatch):
     """The same tiny grid as Ray tasks on a local instance started by the driver."""
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")

@@ -326,7 +326,7 @@ def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
     finally:
         process.wait()
     assert not RunFolder(killed).finished
-    subprocess.run([sys.executable, str(script), str(killed)], env=env, check=True)
+    run_recipe(create_recipe("meta_init", overrides=overrides), killed, progress=False)  # the rerun
 
     assert same_weights(reference, killed)
     assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()

@@ -20,6 +20,7 @@ from depth_recipes.training import RunFolder
 from .test_cli import TINY_ARGS
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+pytestmark = pytest.mark.xdist_group("torchrun")  # its module fixture is built once: one worker runs it
 
 
 def torchrun(out, *args, wait=True):
@@ -42,28 +43,38 @@ def test_the_cli_leaves_a_callers_process_group_alone(tmp_path, capsys):
     assert "meta_init" in capsys.readouterr().out
 
 
-@pytest.mark.slow
-def test_meta_init_under_torchrun_in_both_modes(tmp_path):
+ARGS = ["meta.epochs=3", "checkpoint_every=2"]  # checkpoints inside the meta stage, for the kill below
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """The tiny meta_init run under torchrun in each distributed mode, trained once for this module."""
+    out = tmp_path_factory.mktemp("torchrun")
     for mode in ("synced", "local"):
-        done = torchrun(tmp_path / mode, f"distributed.mode={mode}")
+        done = torchrun(out / mode, f"distributed.mode={mode}", *ARGS)
         assert done.returncode == 0, done.stderr[-3000:]
-        folder = RunFolder(tmp_path / mode)
+    return out
+
+
+@pytest.mark.slow
+def test_meta_init_under_torchrun_in_both_modes(finished):
+    for mode in ("synced", "local"):
+        folder = RunFolder(finished / mode)
         assert folder.finished and "synthetic/va" in json.loads(folder.results.read_text())
         # 16 training images: 8 per rank, 2 batches of 4 each; rank 0 alone logs, once per update.
         assert [(r["stage"], r["step"]) for r in folder.read_metrics()] == [
-            ("meta", 2), ("meta", 4), ("supervised", 1), ("supervised", 2)]
-    again = torchrun(tmp_path / "local", "distributed.mode=local")
+            *(("meta", step) for step in range(2, 13, 2)), ("supervised", 1), ("supervised", 2)]
+    again = torchrun(finished / "local", "distributed.mode=local", *ARGS)
     assert again.returncode == 0 and "is finished: nothing to train" in again.stdout
     # Local mode averages the explored weights once per meta-iteration instead of the gradients at
     # every inner step: with L = 2 steps of a nonlinear net the two trajectories differ.
-    synced, local = (load_file(tmp_path / mode / "model.safetensors") for mode in ("synced", "local"))
+    synced, local = (load_file(finished / mode / "model.safetensors") for mode in ("synced", "local"))
     assert not all(torch.equal(synced[k], local[k]) for k in synced)
 
 
 @pytest.mark.slow
-def test_torchrun_resume_after_sigkill_is_bit_identical(tmp_path):
-    args = ["meta.epochs=3", "checkpoint_every=2"]
-    assert torchrun(tmp_path / "reference", *args).returncode == 0
+def test_torchrun_resume_after_sigkill_is_bit_identical(finished, tmp_path):
+    args, reference = ARGS, finished / "synced"  # synced is the default mode
     killed = tmp_path / "killed"
     process = torchrun(killed, *args, wait=False)
     try:
@@ -82,6 +93,6 @@ def test_torchrun_resume_after_sigkill_is_bit_identical(tmp_path):
         process.wait()
     assert not RunFolder(killed).finished
     assert torchrun(killed, *args).returncode == 0
-    a, b = load_file(tmp_path / "reference" / "model.safetensors"), load_file(killed / "model.safetensors")
+    a, b = load_file(reference / "model.safetensors"), load_file(killed / "model.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert RunFolder(killed).read_metrics() == RunFolder(tmp_path / "reference").read_metrics()
+    assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()
