@@ -207,6 +207,26 @@ def test_run_folder_of_another_recipe_or_config_is_refused(tiny_run_copy):
 
 
 @pytest.mark.slow
+def test_one_merge_of_every_override_resolves_as_one_key_at_a_time():
+    """build_config sets the overrides in one merge (each merge copies the whole config); the merge of
+    one key at a time is its reference: the presets, the tiny runs' overrides and a mix of nested
+    sections, dotted keys and data.options agree."""
+    from omegaconf import OmegaConf
+
+    from depth_recipes.recipes import config
+    from depth_recipes.recipes.presets import AUTHORS_PRESET, BENCH_PRESET
+
+    base = OmegaConf.structured(config.RecipeConfig(recipe="meta_init"))
+    mixed = {"meta": {"epochs": 2, "batch_size": 8}, "meta.epochs": 3, "data.size": [48, 64],
+             "data.options": {"synthetic/va": {"environments": 2}}, "model.encoder_args": {"drop_rate": 0.1}}
+    for dotted in (AUTHORS_PRESET, BENCH_PRESET, TINY, config.parse_overrides(mixed), {**BENCH_PRESET, **TINY}):
+        assert OmegaConf.to_yaml(config._merge(base, dotted)) == OmegaConf.to_yaml(config._merge_each(base, dotted))
+    with pytest.raises(ConfigError, match=r"Unknown config key 'meta.epoch'; did you mean meta.epochs"):
+        config._merge(base, {"train.epochs": 2, "meta.epoch": 1})
+    with pytest.raises(ConfigError, match=r"Invalid value for data.size.0: Cannot merge incompatible container"):
+        config._merge(base, {"data.size.0": 32})  # was a TypeError's traceback
+
+
 def test_authors_preset(tmp_path):
     recipe = create_recipe("meta_only", preset="authors", overrides=TINY)
     config = recipe.config

@@ -53,7 +53,7 @@ def flat_keys(node: Any = None, prefix: str = "") -> list[str]:
     return keys
 
 
-def _one_line(error: OmegaConfBaseException, key: str) -> str:
+def _one_line(error: OmegaConfBaseException | TypeError, key: str) -> str:
     message = str(error).splitlines()[0]
     if isinstance(error, ConfigKeyError):
         close = difflib.get_close_matches(key, flat_keys(), n=3, cutoff=0.6)
@@ -86,12 +86,26 @@ def parse_overrides(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, A
 
 
 def _merge(config, dotted: Mapping[str, Any]):
+    """``config`` with the dotted keys set: one merge of one patch (each merge copies the whole
+    config, and configs resolve at every cell of a grid); on an error, `_merge_each` names the key."""
+    try:
+        patch = OmegaConf.create({})
+        for key, value in dotted.items():
+            OmegaConf.update(patch, key, value, force_add=True)
+        return OmegaConf.merge(config, patch)
+    except (OmegaConfBaseException, TypeError):  # TypeError: a list's item set as a key (data.size.0=32)
+        return _merge_each(config, dotted)
+
+
+def _merge_each(config, dotted: Mapping[str, Any]):
+    """`_merge` one key at a time: the reference it is tested against, and the path that names the
+    key an error is about."""
     for key, value in dotted.items():
         try:
             patch = OmegaConf.create({})
             OmegaConf.update(patch, key, value, force_add=True)
             config = OmegaConf.merge(config, patch)
-        except OmegaConfBaseException as error:
+        except (OmegaConfBaseException, TypeError) as error:
             raise ConfigError(_one_line(error, key)) from None
     return config
 
