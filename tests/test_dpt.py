@@ -165,6 +165,7 @@ def test_a_dpt_meta_init_run_evaluates_and_resumes_bit_identical_after_sigkill(t
     assert first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
     assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()
     assert RunFolder(killed).read_results() == RunFolder(reference).read_results()
+    capsys.readouterr()  # what the reference run printed
     assert main(["eval", str(killed), "--data", "synthetic/va", "--json"]) == 0
     scored = json.loads(capsys.readouterr().out)["synthetic/va"]
     assert scored["abs_rel"] == pytest.approx(RunFolder(reference).read_results()["synthetic/va"]["abs_rel"])

@@ -3,6 +3,7 @@ CLI's eval and export-pointcloud, a SIGKILL and resume, the NeRF depth source, t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -108,8 +109,9 @@ sys.exit(main(sys.argv[2:]))
 
 
 def kill_and_rerun(tmp_path: Path, args: list[str]) -> tuple[Path, Path]:
-    """``depth-recipes run meta_init ARGS`` (as a script, from the repository) into a reference
-    folder, and into a second one killed inside the meta stage and then run again: both folders."""
+    """``depth-recipes run meta_init ARGS`` into a reference folder (in this process), and (as a
+    script, from the repository) into a second one killed inside the meta stage and then run
+    again: both folders."""
     script = tmp_path / "run.py"
     script.write_text(KILL_SCRIPT)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -119,7 +121,8 @@ def kill_and_rerun(tmp_path: Path, args: list[str]) -> tuple[Path, Path]:
                               cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
 
     reference, killed = tmp_path / "reference", tmp_path / "killed"
-    assert run("plain", reference).returncode == 0
+    with contextlib.chdir(ROOT):
+        assert main(["run", "meta_init", "--out", str(reference), *args]) == 0
     done = run("kill", killed)
     assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
     assert not RunFolder(killed).finished

@@ -84,8 +84,8 @@ def test_bf16_supervised_trains_resumes_bit_identical_after_sigkill_and_scores(t
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
     assert not RunFolder(killed).finished
-    for out in (killed, reference):  # the resume, then the uninterrupted run
-        subprocess.run([sys.executable, str(script), str(out)], env=env, check=True, timeout=300)
+    for out in (killed, reference):  # the resume, then the uninterrupted run, in this process (1 thread)
+        run_recipe(create_recipe("supervised", overrides=overrides), out, progress=False)
 
     assert same_weights(reference, killed)
     assert RunFolder(killed).read_metrics() == RunFolder(reference).read_metrics()
