@@ -4,10 +4,6 @@ and a DepthNet that compiles (replicate padding as slices and cat)."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -23,6 +19,7 @@ from depth_recipes.recipes.config import MetaConfig, StageConfig
 from depth_recipes.training import RunFolder
 from depth_recipes.training.stages import FirstOrderMAMLStage, ReptileStage, SupervisedStage
 
+from . import children
 from .tiny import TINY
 
 ROOT = Path(__file__).parents[1]
@@ -50,39 +47,18 @@ def test_fp16_is_refused_on_cpu_before_anything_is_written(tmp_path, capsys):
     assert not out.exists()
 
 
-KILL_SCRIPT = """
-import os, signal, sys
-sys.path.insert(0, {root!r})
-import torch
-from depth_recipes.pipeline import run_recipe
-from depth_recipes.recipes import create_recipe
-from depth_recipes.training import RunFolder
-
-save = RunFolder.save_checkpoint
-
-
-def save_then_die(self, state):  # SIGKILL right after the first checkpoint inside the stage
-    save(self, state)
-    if state["progress"]["stage"] == 0 and state["progress"]["update"] > 0 and os.environ.get("KILL"):
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-RunFolder.save_checkpoint = save_then_die
-torch.set_num_threads(1)
-run_recipe(create_recipe("supervised", overrides={overrides!r}), sys.argv[1], progress=False)
-"""
+def _killed_inside_the_stage(overrides: dict, folder: str) -> None:
+    """(In a child) the supervised run, SIGKILLed right after its first checkpoint inside the stage."""
+    children.kill_after_checkpoint(lambda run_folder, state: state["progress"]["stage"] == 0
+                                   and state["progress"]["update"] > 0)
+    children.train("supervised", overrides, folder)
 
 
 @pytest.mark.slow
 def test_bf16_supervised_trains_resumes_bit_identical_after_sigkill_and_scores(tmp_path):
     overrides = {**TINY, "precision": "bf16", "checkpoint_every": 2}
-    script = tmp_path / "run.py"
-    script.write_text(KILL_SCRIPT.format(root=str(ROOT), overrides=overrides))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     killed, reference = tmp_path / "killed", tmp_path / "reference"
-    done = subprocess.run([sys.executable, str(script), str(killed)], env={**env, "KILL": "1"},
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
+    children.run_killed(_killed_inside_the_stage, overrides, str(killed))
     assert not RunFolder(killed).finished
     for out in (killed, reference):  # the resume, then the uninterrupted run, in this process (1 thread)
         run_recipe(create_recipe("supervised", overrides=overrides), out, progress=False)

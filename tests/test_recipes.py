@@ -5,10 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,6 +18,7 @@ from depth_recipes.recipes import ConfigError, Stage, compute_matched_overrides,
 from depth_recipes.recipes.config import MetaConfig, StageConfig, config_to_yaml, load_config
 from depth_recipes.training import ReptileStage, RunFolder, SupervisedStage, stage_runner
 
+from . import children
 from .tiny import TINY
 
 RECIPES = ["supervised", "meta_only", "meta_init", "pretrain", "grad_accum", "maml"]
@@ -303,19 +300,10 @@ def test_config_round_trips_through_yaml_and_files(tmp_path):
         create_recipe("maml", config_file=tmp_path / "missing.yaml")
 
 
-KILL_SCRIPT = """
-import sys
-from depth_recipes.pipeline import run_recipe
-from depth_recipes.recipes import create_recipe
-overrides = {tiny!r}
-run_recipe(create_recipe("meta_init", overrides=overrides), sys.argv[1], progress=False)
-"""
-
-
-def _wait_for_meta_checkpoint(folder: Path, process: subprocess.Popen, timeout: float = 120) -> None:
+def _wait_for_meta_checkpoint(folder: Path, child, timeout: float = 120) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        assert process.poll() is None, "the run ended before it could be killed"
+        assert child.is_alive(), "the run ended before it could be killed"
         if (folder / "checkpoint.pt").is_file():
             try:
                 progress = torch.load(folder / "checkpoint.pt", weights_only=True)["progress"]
@@ -335,16 +323,13 @@ def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
     reference = tmp_path / "reference"
     run_recipe(create_recipe("meta_init", overrides=overrides), reference, progress=False)
 
-    script = tmp_path / "run.py"
-    script.write_text(KILL_SCRIPT.format(tiny=overrides))
     killed = tmp_path / "killed"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen([sys.executable, str(script), str(killed)], env=env)
+    child = children.start(children.train, "meta_init", overrides, str(killed))
     try:
-        _wait_for_meta_checkpoint(killed, process)
-        process.send_signal(signal.SIGKILL)
+        _wait_for_meta_checkpoint(killed, child)
     finally:
-        process.wait()
+        child.kill()  # SIGKILL, wherever it is
+        child.join()
     assert not RunFolder(killed).finished
     run_recipe(create_recipe("meta_init", overrides=overrides), killed, progress=False)  # the rerun
 
@@ -353,25 +338,11 @@ def test_sigkill_mid_meta_stage_resumes_bit_identical(tmp_path):
     assert json.loads((killed / "results.json").read_text()) == json.loads((reference / "results.json").read_text())
 
 
-KILL_AT_BOUNDARY = """
-import os, signal, sys
-from depth_recipes.pipeline import run_recipe
-from depth_recipes.recipes import create_recipe
-from depth_recipes.training import RunFolder
-
-boundary = int(sys.argv[2])
-save = RunFolder.save_checkpoint
-
-
-def save_then_die(self, state):  # SIGKILL right after the checkpoint that starts stage `boundary`
-    save(self, state)
-    if state["progress"] == {{"stage": boundary, "epoch": 0, "update": 0, "step": 0}}:
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-RunFolder.save_checkpoint = save_then_die
-run_recipe(create_recipe({name!r}, overrides={overrides!r}), sys.argv[1], progress=False)
-"""
+def _killed_at_boundary(name: str, overrides: dict, folder: str, boundary: int) -> None:
+    """(In a child) the run, SIGKILLed right after the checkpoint that starts stage ``boundary``."""
+    start = {"stage": boundary, "epoch": 0, "update": 0, "step": 0}
+    children.kill_after_checkpoint(lambda run_folder, state: state["progress"] == start)
+    run_recipe(create_recipe(name, overrides=overrides), folder, progress=False)
 
 
 @pytest.mark.slow
@@ -384,14 +355,9 @@ def test_sigkill_at_every_stage_boundary_resumes_bit_identical(tiny_run, tmp_pat
     reference = RunFolder(tiny_run(name))
     stages = list(dict.fromkeys(r["stage"] for r in reference.read_metrics() if r["stage"] != "eval"))
     assert stages == STAGES[name]
-    script = tmp_path / "kill.py"
-    script.write_text(KILL_AT_BOUNDARY.format(name=name, overrides=TINY))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for boundary in range(1, len(stages) + 1):
         killed = RunFolder(tmp_path / f"killed-at-{boundary}")
-        done = subprocess.run([sys.executable, str(script), str(killed.path), str(boundary)], env=env,
-                              capture_output=True, text=True, timeout=300)
-        assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
+        children.run_killed(_killed_at_boundary, name, TINY, str(killed.path), boundary)
         assert torch.load(killed.checkpoint, weights_only=True)["optimizer"] is None and not killed.finished
         run(name, killed.path)  # the same command again
         assert same_weights(reference.path, killed.path), boundary
@@ -453,30 +419,16 @@ def poison_training_data(monkeypatch):
     monkeypatch.setattr(trainer, "create_train_dataset", lambda config: PoisonedTrainData(create(config)))
 
 
-POISON_SCRIPT = """
-import os, signal, sys
-sys.path.insert(0, {root!r})
-import depth_recipes.training.trainer as trainer
-from depth_recipes.pipeline import run_recipe
-from depth_recipes.recipes import create_recipe
-from depth_recipes.training import RunFolder
-from tests.test_recipes import PoisonedTrainData
+def _killed_after_a_skip(name: str, overrides: dict, folder: str) -> None:
+    """(In a child) the run on poisoned data, SIGKILLed right after the checkpoint that follows its
+    first skipped update."""
+    import depth_recipes.training.trainer as trainer
 
-create = trainer.create_train_dataset
-trainer.create_train_dataset = lambda config: PoisonedTrainData(create(config))
-save = RunFolder.save_checkpoint
-
-
-def save_then_die(self, state):  # SIGKILL right after the checkpoint that follows the first skipped update
-    save(self, state)
-    rows = self.read_metrics()
-    if rows and rows[-1].get("skipped"):
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-RunFolder.save_checkpoint = save_then_die
-run_recipe(create_recipe({name!r}, overrides={overrides!r}), sys.argv[1], progress=False)
-"""
+    create = trainer.create_train_dataset
+    trainer.create_train_dataset = lambda config: PoisonedTrainData(create(config))
+    children.kill_after_checkpoint(lambda run_folder, state: bool((rows := run_folder.read_metrics())
+                                                                   and rows[-1].get("skipped")))
+    run_recipe(create_recipe(name, overrides=overrides), folder, progress=False)
 
 
 @pytest.mark.slow
@@ -488,12 +440,8 @@ def test_a_kill_right_after_a_skipped_update_resumes_bit_identical(tmp_path, mon
     Before the wrapper contract the skipped row merged into the next, and a skip left NaN in the
     running statistics (or, under accumulation, in every later gradient)."""
     overrides = {**TINY, "on_nonfinite": "skip", "checkpoint_every": 1, "data.train_limit": 16, "data.test_limit": 1}
-    script = tmp_path / "poisoned.py"
-    script.write_text(POISON_SCRIPT.format(name=name, overrides=overrides, root=str(Path(__file__).parents[1])))
     killed = tmp_path / "killed"
-    done = subprocess.run([sys.executable, str(script), str(killed)], env={**os.environ, "OMP_NUM_THREADS": "1"},
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == -signal.SIGKILL, done.stderr[-3000:]
+    children.run_killed(_killed_after_a_skip, name, overrides, str(killed))
     assert RunFolder(killed).read_metrics()[-1]["skipped"] and not RunFolder(killed).finished
     poison_training_data(monkeypatch)
     reference = tmp_path / "reference"
