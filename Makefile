@@ -6,9 +6,12 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test test-fast demo bench lint docs screenshot screens clean
 
+# uv installs the 6 GB of wheels (torch's CUDA build among them) in parallel: about 30 s, where pip
+# takes 1.5-2.5 minutes; --compile-bytecode, since this environment may not write .pyc files later.
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c constraints.txt -e '.[depth,dev,ray,docs]'
+	$(PY) -m pip install -q uv
+	$(VENV)/bin/uv pip install -q --compile-bytecode --python $(PY) -c constraints.txt -e '.[depth,dev,ray,docs]'
 	touch $(STAMP)
 
 # mypy reads [tool.mypy] in pyproject.toml: --strict on reptile_opt (the library's types are its contract).

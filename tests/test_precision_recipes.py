@@ -213,28 +213,32 @@ def test_depthnet_state_dict_keys_are_those_of_the_padding_mode_formulation():
     net.decoder.head.load_state_dict(old_head.state_dict())
 
 
-def train_steps(net, steps=3):
-    opt = torch.optim.SGD(net.parameters(), lr=0.05)
-    g = torch.Generator().manual_seed(0)
-    losses = []
-    for _ in range(steps):
-        x, y = torch.rand(2, 3, 32, 32, generator=g), 1 + torch.rand(2, 1, 32, 32, generator=g)
-        opt.zero_grad()
-        loss = torch.nn.functional.mse_loss(net(x), y)
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    return losses
+# SGD, not the default AdamW: Adam's step is about ±lr wherever a gradient is near zero, so it turns
+# rounding there into steps of lr and the weights could be compared only loosely.
+SGD = {"train.optimizer": "sgd", "train.lr": 0.05}
 
 
 @pytest.mark.slow
-def test_a_compiled_depthnet_trains_as_the_eager_one_to_rounding():
-    torch.manual_seed(0)
-    eager = DepthNet("test_resnet", init_depth=1.5)
-    compiled = DepthNet("test_resnet", init_depth=1.5)
-    compiled.load_state_dict(eager.state_dict())
-    eager_losses = train_steps(eager)
-    compiled_losses = train_steps(torch.compile(compiled))
-    assert compiled_losses == pytest.approx(eager_losses, rel=1e-4)
-    for (name, a), b in zip(eager.state_dict().items(), compiled.state_dict().values(), strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+def test_model_compile_trains_evaluates_and_ends_as_the_eager_run_to_rounding(tiny_run, tmp_path, caplog):
+    """`model.compile=true` through the trainer: the DepthNet (replicate padding as slices and cat)
+    compiled by inductor for training and for evaluation, its trajectory, weights, BatchNorm
+    statistics and scores those of the same run in eager mode to rounding, its compile time logged."""
+    eager = RunFolder(tiny_run("supervised", **SGD))
+    out = tmp_path / "compiled"
+    with caplog.at_level("INFO", logger="depth_recipes"):
+        results = run_recipe(create_recipe("supervised", overrides={**TINY, **SGD, "model.compile": True}), out,
+                             progress=False)
+    compiled = RunFolder(out)
+    assert "model.compile: the first update of stage supervised took" in caplog.text
+    assert [m["compile"] for m in compiled.read_machines()] == [True]
+    losses, eager_losses = ([r["loss"] for r in run.read_metrics() if "loss" in r] for run in (compiled, eager))
+    assert len(losses) == 4 and losses == pytest.approx(eager_losses, rel=1e-4)
+    first, second = load_file(eager.weights), load_file(compiled.weights)
+    assert first.keys() == second.keys()
+    for name in first:
+        torch.testing.assert_close(second[name], first[name], rtol=1e-4, atol=1e-5,
+                                   msg=lambda message, name=name: f"{name}: {message}")
+    scores, eager_scores = results["synthetic/va"], eager.read_results()["synthetic/va"]
+    assert scores.keys() == eager_scores.keys() and "abs_rel" in scores
+    for metric, value in eager_scores.items():
+        assert scores[metric] == (pytest.approx(value, rel=1e-4, abs=1e-6) if isinstance(value, float) else value)
