@@ -203,7 +203,6 @@ def test_run_folder_of_another_recipe_or_config_is_refused(tiny_run_copy):
         run("supervised", tmp_path, seed=5)
 
 
-@pytest.mark.slow
 def test_one_merge_of_every_override_resolves_as_one_key_at_a_time():
     """build_config sets the overrides in one merge (each merge copies the whole config); the merge of
     one key at a time is its reference: the presets, the tiny runs' overrides and a mix of nested
@@ -224,6 +223,7 @@ def test_one_merge_of_every_override_resolves_as_one_key_at_a_time():
         config._merge(base, {"data.size.0": 32})  # was a TypeError's traceback
 
 
+@pytest.mark.slow
 def test_authors_preset(tmp_path):
     recipe = create_recipe("meta_only", preset="authors", overrides=TINY)
     config = recipe.config
