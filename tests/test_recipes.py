@@ -342,7 +342,7 @@ def _killed_at_boundary(name: str, overrides: dict, folder: str, boundary: int) 
     """(In a child) the run, SIGKILLed right after the checkpoint that starts stage ``boundary``."""
     start = {"stage": boundary, "epoch": 0, "update": 0, "step": 0}
     children.kill_after_checkpoint(lambda run_folder, state: state["progress"] == start)
-    run_recipe(create_recipe(name, overrides=overrides), folder, progress=False)
+    children.train(name, overrides, folder)
 
 
 @pytest.mark.slow
@@ -422,13 +422,10 @@ def poison_training_data(monkeypatch):
 def _killed_after_a_skip(name: str, overrides: dict, folder: str) -> None:
     """(In a child) the run on poisoned data, SIGKILLed right after the checkpoint that follows its
     first skipped update."""
-    import depth_recipes.training.trainer as trainer
-
-    create = trainer.create_train_dataset
-    trainer.create_train_dataset = lambda config: PoisonedTrainData(create(config))
+    poison_training_data(pytest.MonkeyPatch())  # never undone: the child ends by SIGKILL
     children.kill_after_checkpoint(lambda run_folder, state: bool((rows := run_folder.read_metrics())
                                                                    and rows[-1].get("skipped")))
-    run_recipe(create_recipe(name, overrides=overrides), folder, progress=False)
+    children.train(name, overrides, folder)
 
 
 @pytest.mark.slow
