@@ -262,9 +262,16 @@ class RunFolder:
 
     # ---- the lock -----------------------------------------------------------------------------
     @contextlib.contextmanager
-    def lock(self) -> Iterator[None]:
-        """Hold the folder's lock (``.run.lock``, flock) or refuse at once: one writer per folder."""
-        self.path.mkdir(parents=True, exist_ok=True)
+    def lock(self) -> Iterator[bool]:
+        """Hold the folder's lock (``.run.lock``, flock) or refuse at once: one writer per folder.
+        Yields whether this call created the folder: of two processes that start on one fresh
+        folder, the one refused the lock owns nothing there, whichever of them made the folder."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.mkdir()
+            created = True
+        except FileExistsError:
+            created = False
         with open(self.path / LOCK_NAME, "a+") as handle:
             try:
                 fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -279,7 +286,7 @@ class RunFolder:
             handle.flush()
             try:
                 remove_stale_temporaries(self.path, WRITTEN)  # nobody else writes here now
-                yield
+                yield created
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 

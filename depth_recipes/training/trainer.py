@@ -153,14 +153,16 @@ class Trainer:
         if self.rank != 0:
             with deterministic_algorithms(self.config.deterministic):
                 return self._fit()
-        created, self._claimed = not self.run.path.exists(), False
-        try:
-            with self.run.lock(), deterministic_algorithms(self.config.deterministic):
+        self._claimed = False
+        with self.run.lock() as created, deterministic_algorithms(self.config.deterministic):
+            try:
                 return self._fit()
-        except BaseException:
-            if created and not self._claimed and self.run.path.is_dir():  # a refused start claims nothing
-                shutil.rmtree(self.run.path, ignore_errors=True)
-            raise
+            except BaseException:
+                # A start that failed before it wrote anything, in a folder its lock created: no trace.
+                # Decided under the lock: a run refused the lock removes nothing.
+                if created and not self._claimed and self.run.path.is_dir():
+                    shutil.rmtree(self.run.path, ignore_errors=True)
+                raise
 
     def _finished_results(self) -> dict[str, dict[str, float]] | None:
         """A finished folder's results, verified; None where only the final files need rewriting
