@@ -1,5 +1,5 @@
 # The documentation site: `make docs` builds it into build/site with `mkdocs build --strict`.
-# Everything it needs is local: no plugin here fetches anything (no inventories, no social cards).
+# Everything it needs is local: no plugin fetches anything (no inventories, no social cards, no web fonts).
 site_name: reptile-opt
 site_description: Reptile meta-learning as a torch.optim optimizer, and depth-estimation recipes built on it
 docs_dir: docs
@@ -18,6 +18,7 @@ extra_css:
 
 theme:
   name: material
+  font: false  # the system's fonts: the site loads nothing from the web
   features:
     - navigation.sections
     - navigation.top
@@ -43,7 +44,7 @@ plugins:
           options:
             docstring_style: google
             # The docstrings document parameters in prose ("min_depth, max_depth: ..."), and the
-            # types live in the signatures: griffe's nits about those are not errors here.
+            # types live in the signatures: griffe's nits about those are not errors.
             docstring_options:
               warn_unknown_params: false
               warn_missing_types: false
