@@ -9,11 +9,19 @@ import json
 import shutil
 
 import pytest
+import torch
 
+from depth_recipes.cli import main
 from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training import RunFolder
-from depth_recipes.training.run_folder import LOCK_NAME, RunFolderError
+from depth_recipes.training.run_folder import (
+    LOCK_NAME,
+    MAX_SKIPPED_SHARE,
+    SKIPPED_FIELD,
+    RunFolderError,
+    SkippedUpdatesError,
+)
 
 from .tiny import TINY
 
@@ -62,3 +70,77 @@ def test_a_failed_start_in_a_folder_it_created_leaves_no_folder(tmp_path):
     with pytest.raises(Exception, match="make no full update"):
         run(tmp_path / "run", **{"train.batch_size": 64})
     assert not (tmp_path / "run").exists()
+
+
+def test_a_finished_run_without_results_is_rescored_from_its_weights(finished, tmp_path, monkeypatch):
+    """keep_checkpoint=false and results.json deleted: the weights (digest and config checked)
+    are scored again; nothing retrains over them."""
+    from depth_recipes.training.trainer import Trainer
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(Trainer, "_run_stage", no_training)
+    out = tmp_path / "run"
+    shutil.copytree(finished.path, out)
+    folder = RunFolder(out)
+    weights, rows = folder.weights.read_bytes(), folder.metrics.read_text()
+    folder.results.unlink()
+    assert run(out, keep_checkpoint=False) == finished.read_results()
+    assert folder.weights.read_bytes() == weights and folder.metrics.read_text() == rows
+    assert not folder.checkpoint.exists()
+
+
+def test_damaged_weights_without_results_are_refused_not_retrained(finished, tmp_path):
+    """The weights fail their digest: refused, naming the file, and left as they are."""
+    out = tmp_path / "run"
+    shutil.copytree(finished.path, out)
+    folder = RunFolder(out)
+    folder.results.unlink()
+    data = bytearray(folder.weights.read_bytes())
+    data[-8:] = bytes(8 * [7])  # the last tensor's bytes: it parses, and fails its digest
+    folder.weights.write_bytes(bytes(data))
+    with pytest.raises(RunFolderError, match="do not match its digest"):
+        run(out, keep_checkpoint=False)
+    assert folder.weights.read_bytes() == bytes(data) and not folder.results.exists()
+
+
+class NanImages(torch.utils.data.Dataset):
+    """The training images whose index is in ``poisoned`` are NaN: every update drawing one is skipped."""
+
+    def __init__(self, dataset, poisoned):
+        self.dataset, self.poisoned = dataset, poisoned
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        item = self.dataset[index]
+        return {**item, "image": torch.full_like(item["image"], float("nan"))} if index in self.poisoned else item
+
+
+def poison(monkeypatch, poisoned):
+    import depth_recipes.training.trainer as trainer
+
+    create = trainer.create_train_dataset
+    monkeypatch.setattr(trainer, "create_train_dataset", lambda config: NanImages(create(config), poisoned))
+
+
+def test_results_record_the_share_of_skipped_updates(finished, tmp_path, monkeypatch):
+    assert all(metrics[SKIPPED_FIELD] == 0.0 for metrics in finished.read_results().values())
+    poison(monkeypatch, {5})  # one of the two updates (8 images, batches of 4) draws it
+    results = run(tmp_path / "run", on_nonfinite="skip")
+    assert [m[SKIPPED_FIELD] for m in results.values()] == [0.5] and MAX_SKIPPED_SHARE == 0.5
+
+
+def test_a_run_whose_every_update_was_skipped_fails_and_is_not_scored(tmp_path, monkeypatch, capsys):
+    poison(monkeypatch, set(range(8)))
+    out = tmp_path / "run"
+    with pytest.raises(SkippedUpdatesError, match="2 of 2 updates were skipped"):
+        run(out, on_nonfinite="skip")
+    folder = RunFolder(out)
+    assert not folder.results.exists() and not folder.weights.exists()
+    args = [f"{k}={json.dumps(v)}" for k, v in {**SMALL, "on_nonfinite": "skip"}.items()]
+    assert main(["run", "supervised", "--out", str(out), *args]) == 2  # the resume says it again, in one line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2 of 2 updates were skipped" in err[0]

@@ -43,8 +43,8 @@ from ..recipes.config import ConfigError, RecipeConfig, config_changes, config_f
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RunFolder", "RunFolderError", "DamagedFileError", "WeightsFileError", "load_weights", "run_weights",
-           "state_digest"]
+__all__ = ["RunFolder", "RunFolderError", "DamagedFileError", "WeightsFileError", "SkippedUpdatesError",
+           "load_weights", "run_weights", "state_digest", "MAX_SKIPPED_SHARE", "SKIPPED_FIELD"]
 
 LOCK_NAME = ".run.lock"
 # The files a run writes atomically: a killed writer leaves a `.NAME.*.tmp` of one of them.
@@ -61,6 +61,18 @@ class RunFolderError(ConfigError):
 
 class DamagedFileError(RunFolderError):
     """A file of the run folder that is unreadable or fails its digest."""
+
+
+MAX_SKIPPED_SHARE = 0.5
+"""The largest share of a run's updates that may be skipped (``on_nonfinite=skip``) for its weights
+to be scored; a run that skipped more fails with `SkippedUpdatesError`."""
+SKIPPED_FIELD = "skipped_updates"
+"""The key under every test set of results.json that holds the share of the run's updates skipped."""
+
+
+class SkippedUpdatesError(FloatingPointError):
+    """More than `MAX_SKIPPED_SHARE` of a run's updates were skipped for non-finite values: its
+    weights are barely trained, so they are not scored (no results.json, no model.safetensors)."""
 
 
 def state_digest(state: Any) -> str:
@@ -409,6 +421,12 @@ class RunFolder:
         raise RunFolderError(f"{self.config} is missing and neither {self.weights.name} nor {self.checkpoint.name} "
                              f"stores the run's config: restore config.yaml (`depth-recipes show RECIPE` with the "
                              "run's overrides prints it) or train the run again in another folder")
+
+    def skipped_share(self) -> tuple[int, int]:
+        """(skipped, attempted): the update rows of metrics.jsonl (``eval`` rows aside) and how
+        many of them were skipped (``"skipped": true``)."""
+        rows = [r for r in self.read_metrics() if r.get("stage") != "eval"]
+        return sum(bool(r.get("skipped")) for r in rows), len(rows)
 
     def write_results(self, results: dict[str, dict[str, float]]) -> None:
         atomic_write_text(self.results, json.dumps(finite_or_null(results), indent=2, allow_nan=False))

@@ -31,7 +31,7 @@ from ..recipes.config import ConfigError, RecipeConfig, config_to_yaml
 from ..recipes.stage import Stage
 from .data import EpochOrder, create_train_dataset, epoch_loader, median_depth
 from .loggers import MetricsLogger
-from .run_folder import DamagedFileError, RunFolder
+from .run_folder import MAX_SKIPPED_SHARE, SKIPPED_FIELD, DamagedFileError, RunFolder, SkippedUpdatesError, load_weights
 from .runtime import (
     bars_disabled,
     bf16_native,
@@ -178,6 +178,8 @@ class Trainer:
             return None
 
     def _fit(self) -> dict[str, dict[str, float]]:
+        if self.run.weights.is_file() and not self.run.results.is_file() and not self.run.checkpoint.is_file():
+            return self._rescore()  # finished (keep_checkpoint=false), its results.json deleted
         if self.run.finished:
             results = self._finished_results()
             if results is not None:
@@ -228,15 +230,44 @@ class Trainer:
             raise
         self._save_checkpoint(model, _position(len(self.stages)))
         if self.rank == 0:  # the ranks hold the same weights: one evaluates and writes
+            share = self._skipped_share()  # barely trained weights: refused before they are scored
             results = self.evaluate(self._compiled(model), self.config, progress=self.progress)
             self.run.write_weights(model, self.config)
-            self.run.write_results(results)
+            self.run.write_results(_with_skipped(results, share))
             if not self.config.keep_checkpoint:
                 self.run.checkpoint.unlink(missing_ok=True)
         self.logger.close()
         if self.world_size > 1:
             torch.distributed.barrier()
         return self.run.read_results()
+
+    def _rescore(self) -> dict[str, dict[str, float]]:
+        """A finished run's results.json scored again from its model.safetensors (digest and stored
+        config checked against this config), where no checkpoint was kept: nothing trains."""
+        self.run.verify_weights(self.config)
+        self.run.restore_config()
+        if self.rank == 0:
+            logger.warning("%s holds no %s: scoring its %s again (its digest and config match); nothing is trained",
+                           self.run.path, self.run.results.name, self.run.weights.name)
+            model = load_weights(build_model(self.config), self.run.weights).to(self.device)
+            results = self.evaluate(model, self.config, progress=self.progress)
+            self.run.write_results(_with_skipped(results, self._skipped_share()))
+        if self.world_size > 1:
+            torch.distributed.barrier()
+        return self.run.read_results()
+
+    def _skipped_share(self) -> float:
+        """The share of the run's updates skipped for non-finite values (metrics.jsonl's rows);
+        SkippedUpdatesError above MAX_SKIPPED_SHARE."""
+        skipped, attempted = self.run.skipped_share()
+        share = skipped / attempted if attempted else 0.0
+        if share > MAX_SKIPPED_SHARE:
+            raise SkippedUpdatesError(
+                f"{self.config.recipe}: {skipped} of {attempted} updates were skipped (non-finite values; "
+                f"on_nonfinite=skip), more than {MAX_SKIPPED_SHARE:.0%}: the weights are barely trained and are not "
+                f"scored ({self.run.metrics.name} marks them); lower the learning rates (meta.inner_lr, "
+                "meta.meta_lr, train.lr) or check the training data")
+        return share
 
     def _save_checkpoint(self, model: nn.Module, position: dict, runner: StageRunner | None = None) -> None:
         lines = self.logger.flush()
@@ -361,6 +392,11 @@ class Trainer:
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         ddp = DistributedDataParallel(model, device_ids=device_ids)
         return torch.compile(ddp) if self.config.model.compile else ddp
+
+
+def _with_skipped(results: dict[str, dict[str, Any]], share: float) -> dict[str, dict[str, Any]]:
+    """``results`` with the share of skipped updates under every test set (`SKIPPED_FIELD`)."""
+    return {name: {**metrics, SKIPPED_FIELD: share} for name, metrics in results.items()}
 
 
 def _skipped(runner: StageRunner) -> int:
