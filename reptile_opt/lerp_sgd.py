@@ -61,16 +61,22 @@ class LerpSGD(Optimizer):
         """Move every param group toward its targets: ``targets[i]`` matches group ``i``'s params.
 
         A ``None`` target leaves its parameter as it is (as a ``None`` gradient does in
-        torch.optim). It runs ``step()``, so step hooks, the profiler's range and LR schedulers
+        torch.optim). Every target must have its parameter's shape (a target that would
+        broadcast is refused before any weight moves). It runs ``step()``, so step hooks, the profiler's range and LR schedulers
         see a step; the lr is read from the group when the step runs, so a step pre hook may
         still change it.
         """
         if len(targets) != len(self.param_groups):
             raise ValueError(f"LerpSGD.step_toward: {len(targets)} target lists for {len(self.param_groups)} "
                              "param groups")
-        for group, target in zip(self.param_groups, targets, strict=True):
-            if len(target) != len(group["params"]):
-                raise ValueError(f"LerpSGD.step_toward: {len(target)} targets for {len(group['params'])} parameters")
+        for i, (group, target) in enumerate(zip(self.param_groups, targets, strict=True)):
+            params = group["params"]
+            if len(target) != len(params):
+                raise ValueError(f"LerpSGD.step_toward: {len(target)} targets for {len(params)} parameters")
+            for j, (p, t) in enumerate(zip(params, target, strict=True)):
+                if t is not None and t.shape != p.shape:  # lerp_ would broadcast it
+                    raise ValueError(f"LerpSGD.step_toward: target {j} of param group {i} has shape "
+                                     f"{tuple(t.shape)}, but its parameter's is {tuple(p.shape)}")
         self._targets = targets
         try:
             self.step()

@@ -134,3 +134,14 @@ def test_import_does_not_import_dynamo():
     code = ("import sys, reptile_opt, reptile_opt.func, reptile_opt.functional, reptile_opt.lerp_sgd; "
             "assert 'torch._dynamo' not in sys.modules, 'imported torch._dynamo'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("shape", [(1,), (3, 1), (1, 3), ()])
+def test_a_target_that_would_broadcast_is_refused_before_any_weight_moves(shape):
+    a, b = torch.zeros(3), torch.zeros(3)
+    opt = LerpSGD([a, b], lr=0.5)
+    seen = []
+    opt.register_step_pre_hook(lambda o, args, kwargs: seen.append(True))
+    with pytest.raises(ValueError, match=r"target 1 of param group 0 has shape \(.*\), but its parameter's is \(3,\)"):
+        opt.step_toward([[torch.ones(3), torch.ones(shape)]])
+    assert torch.equal(a, torch.zeros(3)) and torch.equal(b, torch.zeros(3)) and seen == []
