@@ -287,7 +287,7 @@ def test_bad_config_values(override, message):
 
 def test_config_round_trips_through_yaml_and_files(tmp_path):
     recipe = create_recipe("maml", overrides=["model.encoder=resnet18", "data.size=[64,48]",
-                                              "data.test=[synthetic/va,synthetic/nyu]", "meta.mode=fresh"])
+                                              "data.test=[synthetic/va,synthetic/nyu]", "meta.inner_steps=3"])
     path = tmp_path / "config.yaml"
     path.write_text(recipe.to_yaml())
     assert config_to_yaml(load_config(path)) == recipe.to_yaml()

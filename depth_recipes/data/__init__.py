@@ -49,7 +49,18 @@ def list_datasets() -> list[str]:
 
 
 def create_dataset(name: str, split: str, **kwargs) -> Dataset:
-    """The dataset ``name``'s ``split``; kwargs go to its loader (``root=``, ``transform=``, ...)."""
+    """The dataset ``name``'s ``split``; kwargs go to its loader (``root=``, ``transform=``, ...).
+
+    The names (``list_datasets()``): ``nyuv2`` (the labelled ``.mat``, or ``format="png"``),
+    ``hypersim``, ``replica`` and ``hm3d`` (SimSIN renders; ``split_file=`` required), ``va``,
+    ``folder`` (``rgb/`` and ``depth/`` folders of your own), and the procedural presets
+    ``synthetic/nyu``, ``synthetic/hypersim``, ``synthetic/replica``, ``synthetic/hm3d`` and
+    ``synthetic/va`` (no download). A name registered with ``register_dataset`` works too. Each
+    loader's on-disk layout: docs/datasets.md.
+
+    Raises:
+        ValueError: ``name`` is not registered (the message lists the valid names).
+    """
     if name not in _REGISTRY:
         raise ValueError(f"Unknown dataset {name!r}; valid names: {list_datasets()}")
     return _REGISTRY[name](split, **kwargs)

@@ -1,4 +1,5 @@
-"""Loaders for the paper's datasets, in their on-disk formats (see DATASETS.md).
+"""Loaders for the paper's datasets, in their on-disk formats (the layouts: docs/datasets.md,
+"Pointing the loaders at a real download").
 
 Every item is a dict: ``image`` (3 × H × W float in [0, 1]), ``depth`` (1 × H × W metres),
 ``valid`` (1 × H × W bool), ``intrinsics`` (3 × 3, pixels) and ``name``. The sample list, and

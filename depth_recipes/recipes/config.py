@@ -41,6 +41,11 @@ __all__ = ["ModelConfig", "DataConfig", "MetaConfig", "StageConfig", "GradAccumC
            "load_config", "config_from_yaml", "config_changes", "flat_keys", "flatten_overrides", "dataset_cap",
            "parse_overrides", "test_only_datasets"]
 
+MIN_IMAGE_SIDE = 8
+"""The smallest ``data.size`` side: on fewer pixels the metrics degenerate (one median-scaled
+pixel scores AbsRel 0 and δ1 100 %)."""
+
+
 def flat_keys(node: Any = None, prefix: str = "") -> list[str]:
     """Every dotted key of a RecipeConfig (``data.options`` entries aside)."""
     node = asdict(RecipeConfig()) if node is None else node
@@ -135,12 +140,17 @@ def _check(config: RecipeConfig) -> None:
         if value < 1:
             raise ConfigError(f"Invalid {key}: {value} (must be ≥ 1)")
     for key, value in {"train.epochs": config.train.epochs, "pretrain.epochs": config.pretrain.epochs,
-                       "data.num_workers": config.data.num_workers, "eval_every": config.eval_every}.items():
+                       "grad_accum.epochs": config.grad_accum.epochs, "data.num_workers": config.data.num_workers,
+                       "eval_every": config.eval_every}.items():
         if value < 0:
             raise ConfigError(f"Invalid {key}: {value} (must be ≥ 0)")
+    _check_device(config.device)
     _check_model(config.model)
     if len(config.data.size) != 2 or min(config.data.size) < 1:
         raise ConfigError(f"Invalid data.size: {config.data.size} (expected [H, W] of positive ints)")
+    if min(config.data.size) < MIN_IMAGE_SIDE:
+        raise ConfigError(f"Invalid data.size: {config.data.size} (each side at least {MIN_IMAGE_SIDE} pixels: on "
+                          "fewer the metrics degenerate, one median-scaled pixel scoring AbsRel 0)")
     for key, value in {"data.train_limit": config.data.train_limit, "data.test_limit": config.data.test_limit}.items():
         if value is not None and value < 1:
             raise ConfigError(f"Invalid {key}: {value} (a positive count, or null for all)")
@@ -161,6 +171,9 @@ def _check(config: RecipeConfig) -> None:
         raise ConfigError(f"Invalid seed: {config.seed} (expected an integer in [0, 2**63))")
     if not config.data.test:
         raise ConfigError("Invalid data.test: name at least one test dataset")
+    twice = next((name for i, name in enumerate(config.data.test) if name in config.data.test[:i]), None)
+    if twice is not None:
+        raise ConfigError(f"Invalid data.test: {twice} is named twice (each test set once)")
     from ..data import list_datasets
 
     for name in [config.data.train, *config.data.test]:
@@ -178,6 +191,84 @@ def _check(config: RecipeConfig) -> None:
             raise ConfigError(f"Unknown dataset {name!r} in data.options{hint}; valid: {', '.join(list_datasets())}")
         if not isinstance(options, Mapping):
             raise ConfigError(f"Invalid data.options.{name}: {options!r} (expected a mapping of loader options)")
+        _check_options(name, options)
+
+
+def _loader_keywords(name: str) -> set[str] | None:
+    """The keyword arguments dataset ``name``'s loader takes (``data.options.NAME``), None where its
+    factory takes any (a dataset registered by the user with ``**kwargs``)."""
+    import inspect
+
+    from ..data import _REGISTRY, datasets, synthetic
+
+    # The built-in factories forward their **kwargs to these loaders (depth_recipes/data/__init__.py).
+    forwarded: dict[str, tuple[list[Any], set[str]]] = {
+        "nyuv2": ([datasets.NYUv2LabeledDataset, datasets.FolderDataset], {"format"}),
+        "hypersim": ([datasets.HypersimDataset], set()), "replica": ([datasets.SimSINDataset], set()),
+        "hm3d": ([datasets.SimSINDataset], set()), "va": ([datasets.VADataset], set()),
+        "folder": ([datasets.FolderDataset], set()),
+        **{f"synthetic/{preset}": ([synthetic.SyntheticDataset], {"preset"}) for preset in synthetic.PRESETS}}
+    loaders, keys = forwarded.get(name, ([_REGISTRY[name]], set()))
+    for loader in loaders:
+        parameters = inspect.signature(loader).parameters.values()
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+            return None
+        keys |= {p.name for p in parameters if p.kind is not inspect.Parameter.VAR_POSITIONAL}
+    return keys - {"split", "preset"}
+
+
+def _check_options(name: str, options: Mapping[str, Any]) -> None:
+    """Every key of ``data.options.NAME`` is one its loader takes: checked for every named dataset,
+    those the run does not train or test on too (a later `eval` would meet the typo)."""
+    keywords = _loader_keywords(name)
+    if keywords is None:
+        return
+    for key in options:
+        if key not in keywords:
+            close = difflib.get_close_matches(str(key), sorted(keywords), n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ConfigError(f"Invalid data.options.{name}: {name}'s loader takes no {key!r} ({hint}it takes: "
+                              f"{', '.join(sorted(keywords))})")
+
+
+def _check_device(name: str) -> None:
+    """A device name torch parses (``auto`` aside), not the data-less meta device; whether it is
+    available is the run's question (`training.runtime.resolve_device`)."""
+    if name == "auto":
+        return
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"Invalid device: {name!r} (valid: auto, cpu, cuda, cuda:N, mps)") from None
+    if device.type == "meta":
+        raise ConfigError(f"Invalid device: {name!r} (the meta device holds no data; valid: auto, cpu, cuda, cuda:N, "
+                          "mps)")
+
+
+# timm's ViT arguments that count something: at least one.
+_COUNTED_ENCODER_ARGS = ("depth", "num_heads", "embed_dim", "patch_size")
+
+
+def _check_encoder_args(args: Mapping[str, Any]) -> None:
+    """``model.encoder_args`` that timm would apply as given: keys that are argument names, values
+    given (timm drops null ones), no ``img_size`` (``data.size`` sets it), counts of at least one."""
+    for key, value in args.items():
+        if not str(key).isidentifier():
+            hint = ""
+            if ":" in str(key):
+                name, _, given = str(key).partition(":")
+                hint = f"; YAML reads `{key}` without a space as one key with no value: write {{{name}: {given}}}"
+            raise ConfigError(f"Invalid model.encoder_args key {key!r}: not an argument name{hint}")
+        if value is None:
+            raise ConfigError(f"Invalid model.encoder_args.{key}: null (timm drops null arguments, so it would not "
+                              "apply; give it a value or leave it out)")
+        if key == "img_size":
+            raise ConfigError("Invalid model.encoder_args.img_size: the encoder is built for data.size; set "
+                              "data.size instead")
+        if key in _COUNTED_ENCODER_ARGS and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+            raise ConfigError(f"Invalid model.encoder_args.{key}: {value!r} (a count: an integer ≥ 1)")
 
 
 def _check_model(model: ModelConfig) -> None:
@@ -188,6 +279,7 @@ def _check_model(model: ModelConfig) -> None:
                               "is set")
         if model.encoder_args and model.decoder != "dpt":
             raise ConfigError("Invalid model.encoder_args: they apply to model.decoder=dpt (timm ViTs)")
+        _check_encoder_args(model.encoder_args)
         return
     module, colon, function = model.factory.partition(":")
     if not colon or not module.strip() or not all(part.isidentifier() for part in function.split(".")):
@@ -210,18 +302,64 @@ def test_only_datasets() -> set[str]:
     return {"va", *(f"synthetic/{name}" for name, preset in SYNTHETIC.items() if preset.test_only)}
 
 
+def _layer_scale(flat: Mapping[str, Any]) -> float | None:
+    bench_convnext = flat.get("preset") == "bench" and "convnext" in str(flat.get("model.encoder")) and \
+        flat.get("model.factory") is None
+    return 1.0 if bench_convnext else None  # timm's 1e-6 starts every block switched off
+
+
+# The values the paper ties to others (None in the schema): key -> (the keys it follows, its value
+# from a flat config). A resolved config.yaml holds them filled in.
+DERIVED: dict[str, tuple[tuple[str, ...], Any]] = {
+    "model.max_depth": (("data.train",), lambda flat: dataset_cap(flat["data.train"])),
+    "meta.inner_lr": (("model.encoder",), lambda flat: 5e-4 if "convnext" in str(flat["model.encoder"]) else 1e-3),
+    "grad_accum.lr": (("grad_accum.steps",), lambda flat: 3e-4 * flat["grad_accum.steps"]),
+    "model.layer_scale_init": (("model.encoder", "preset", "model.factory"), _layer_scale),
+}
+
+
 def _derive(config: RecipeConfig) -> RecipeConfig:
     """Fill the values the paper ties to others (written into config.yaml resolved)."""
-    if config.model.max_depth is None:
-        config.model.max_depth = dataset_cap(config.data.train)
-    if config.meta.inner_lr is None:
-        config.meta.inner_lr = 5e-4 if "convnext" in config.model.encoder else 1e-3
-    if config.grad_accum.lr is None:
-        config.grad_accum.lr = 3e-4 * config.grad_accum.steps
-    if config.preset == "bench" and config.model.layer_scale_init is None and "convnext" in config.model.encoder \
-            and config.model.factory is None:
-        config.model.layer_scale_init = 1.0  # timm's 1e-6 starts every block switched off
+    flat = flatten_overrides(asdict(config))
+    for key, (_, value) in DERIVED.items():
+        if flat[key] is None:
+            section, name = key.split(".")
+            setattr(getattr(config, section), name, value(flat))
     return config
+
+
+def _rederived(file_keys: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``file_keys`` (a --config file) without the derived values that a resolved config.yaml holds
+    only because they were derived from keys the overrides now change (a run's config.yaml with
+    another ``model.encoder``: that encoder's ``meta.inner_lr``); a value the user had set is kept."""
+    kept = dict(file_keys)
+    base = flatten_overrides(asdict(RecipeConfig()))
+    for key, (inputs, value) in DERIVED.items():
+        if key not in file_keys or key in overrides:
+            continue
+        changed = [k for k in inputs if k in overrides and overrides[k] != file_keys.get(k, base.get(k))]
+        if not changed:
+            continue
+        before = {**base, **file_keys}
+        try:
+            derived = value(before)
+        except (KeyError, TypeError):
+            continue
+        if derived == file_keys[key]:
+            del kept[key]
+    return kept
+
+
+def _check_derived(config: RecipeConfig) -> None:
+    """The depth range once ``model.max_depth`` is filled: 0 < min_depth < max_depth, init_depth inside."""
+    model = config.model
+    if not model.min_depth > 0:
+        raise ConfigError(f"Invalid model.min_depth: {model.min_depth} (must be > 0 metres)")
+    if not model.min_depth < model.max_depth:
+        raise ConfigError(f"Invalid model.min_depth: {model.min_depth} is not below model.max_depth {model.max_depth}")
+    if model.init_depth is not None and not model.min_depth < model.init_depth < model.max_depth:
+        raise ConfigError(f"Invalid model.init_depth: {model.init_depth} (must lie in (model.min_depth "
+                          f"{model.min_depth}, model.max_depth {model.max_depth}))")
 
 
 def build_config(recipe: str, defaults: Mapping[str, Any] | None = None,
@@ -229,9 +367,10 @@ def build_config(recipe: str, defaults: Mapping[str, Any] | None = None,
                  ) -> RecipeConfig:
     """Resolve a recipe's config: dataclass defaults < recipe defaults < preset < file < overrides."""
     user: dict[str, Any] = {}
+    given = parse_overrides(overrides)
     if config_file is not None:
-        user.update(load_yaml_overrides(config_file))
-    user.update(parse_overrides(overrides))
+        user.update(_rederived(load_yaml_overrides(config_file), given))
+    user.update(given)
     if "recipe" in user and user["recipe"] != recipe:
         raise ConfigError(f"The config names recipe {user['recipe']!r}, but {recipe!r} was asked for")
     user.pop("recipe", None)
@@ -247,7 +386,9 @@ def build_config(recipe: str, defaults: Mapping[str, Any] | None = None,
     config = _merge(config, user)
     resolved = OmegaConf.to_object(config)
     _check(resolved)
-    return _derive(resolved)
+    derived = _derive(resolved)
+    _check_derived(derived)
+    return derived
 
 
 def load_yaml_overrides(path: str | Path) -> dict[str, Any]:

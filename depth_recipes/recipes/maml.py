@@ -15,7 +15,10 @@ from .registry import register_recipe
 from .stage import Stage
 
 
-@register_recipe("maml", "first-order MAML prior learning (support/query halves of each batch), then DSL")
+# The FOMAML stage takes one batch, its halves the support and query sets: Reptile's fresh batches
+# per inner step, task augmentation and discarded BatchNorm statistics are not part of it.
+@register_recipe("maml", "first-order MAML prior learning (support/query halves of each batch), then DSL",
+                 unused=("meta.mode", "meta.augment", "meta.discard_bn_stats"))
 def maml(config: RecipeConfig) -> list[Stage]:
     return [Stage("meta", "fomaml", config.meta.epochs, config.meta),
             Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]

@@ -26,19 +26,21 @@ class _Entry:
     build: StageBuilder
     description: str
     defaults: dict[str, Any]
+    unused: tuple[str, ...] = ()  # keys the recipe does not apply: refused at other than their defaults
 
 
 _REGISTRY: dict[str, _Entry] = {}
 
 
-def register_recipe(name: str, description: str, defaults: Mapping[str, Any] | None = None
-                    ) -> Callable[[StageBuilder], StageBuilder]:
-    """Register ``build(config) -> [Stage, ...]`` as recipe ``name`` (``defaults``: dotted keys)."""
+def register_recipe(name: str, description: str, defaults: Mapping[str, Any] | None = None, *,
+                    unused: Iterable[str] = ()) -> Callable[[StageBuilder], StageBuilder]:
+    """Register ``build(config) -> [Stage, ...]`` as recipe ``name`` (``defaults``: dotted keys;
+    ``unused``: dotted keys its stages do not apply, refused at any value but the schema's default)."""
 
     def decorate(build: StageBuilder) -> StageBuilder:
         if name in _REGISTRY:
             raise ValueError(f"Recipe {name!r} is already registered")
-        _REGISTRY[name] = _Entry(build, description, dict(defaults or {}))
+        _REGISTRY[name] = _Entry(build, description, dict(defaults or {}), tuple(unused))
         return build
 
     return decorate
@@ -90,4 +92,27 @@ def create_recipe(name: str, *, config_file: str | Path | None = None,
     ``depth-recipes show``. Order: defaults < recipe < preset < ``config_file`` < overrides.
     """
     entry = _entry(name)
-    return Recipe(name, build_config(name, entry.defaults, {**parse_overrides(overrides), **dotted}, config_file))
+    given = {**parse_overrides(overrides), **dotted}
+    config = build_config(name, entry.defaults, given, config_file)
+    _refuse_unused(name, entry.unused, config, given, config_file)
+    return Recipe(name, config)
+
+
+def _refuse_unused(name: str, unused: tuple[str, ...], config: RecipeConfig, given: Mapping[str, Any],
+                   config_file: str | Path | None) -> None:
+    """A key recipe ``name`` does not apply, set to other than its default (config.yaml would record
+    it as applied): refused, naming where it came from."""
+    if not unused:
+        return
+    from dataclasses import asdict
+
+    from .config import flatten_overrides, load_yaml_overrides
+
+    values, defaults = flatten_overrides(asdict(config)), flatten_overrides(asdict(RecipeConfig()))
+    for key in unused:
+        if values[key] == defaults[key]:
+            continue
+        from_file = config_file is not None and key in load_yaml_overrides(config_file)
+        source = "" if key in given else f", set by {config_file}" if from_file else f", set by preset={config.preset}"
+        raise ConfigError(f"Invalid {key}={values[key]!r}{source}: recipe {name} does not apply it; leave it at "
+                          f"{defaults[key]!r}")
