@@ -1,5 +1,6 @@
 """The torch.func layer: functional optimizers, BatchedReptile engines, MAML and FOMAML."""
 
+import copy
 import functools
 
 import pytest
@@ -453,3 +454,102 @@ def test_compiled_exploration_keeps_the_non_finite_guarantee():
 def test_compile_is_checked(value, error, message):
     with pytest.raises(error, match=message):
         BatchedReptile(mlp(4), mse, 2, compile=value)
+
+
+# --- BatchedReptile on low-precision weights, and parameters frozen after construction ----------
+
+
+@pytest.mark.parametrize("engine", ["vmap", "serial"])
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_weights_with_inner_lr_zero_stay_bit_identical(engine, dtype):
+    model = mlp(16, seed=3, dtype=dtype)
+    before = [p.detach().clone() for p in model.parameters()]
+    BatchedReptile(model, mse, 2, sgd(0.0), meta_lr=1.0, engine=engine).step(task_batch(13, 4, 0, dtype))
+    assert all(torch.equal(p, b) for p, b in zip(model.parameters(), before, strict=True))
+
+
+@pytest.mark.parametrize("chunk_size", [None, 4])
+def test_bf16_beta_one_lands_on_the_mean_trajectory_rounded_once(chunk_size):
+    model = mlp(16, seed=4, dtype=torch.bfloat16)
+    br = BatchedReptile(model, mse, 2, sgd(0.1), meta_lr=1.0, chunk_size=chunk_size)
+    batch = task_batch(11, 4, 1, torch.bfloat16)
+    explored, _ = br.explore(batch)
+    expected = {n: t.double().mean(dim=0).to(torch.bfloat16) for n, t in explored.items()}
+    br.step(batch)
+    for name, p in model.named_parameters():
+        assert torch.equal(p, expected[name]), name
+
+
+def frozen_after_construction(meta_optimizer=None):
+    model = mlp(4, seed=5)
+    br = BatchedReptile(model, mse, 2, sgd(0.1), meta_lr=0.5, meta_optimizer=meta_optimizer)
+    model[0].weight.requires_grad_(False)
+    return model, br
+
+
+@pytest.mark.parametrize("meta_optimizer", [None, functools.partial(torch.optim.Adam, lr=0.01)])
+def test_a_parameter_frozen_after_construction_sits_out(meta_optimizer):
+    model, br = frozen_after_construction(meta_optimizer)
+    frozen = model[0].weight.detach().clone()
+    others = [p.detach().clone() for p in model.parameters() if p.requires_grad]
+    br.step(task_batch(3, 4, 2))
+    assert torch.equal(model[0].weight, frozen)
+    trained = [p for p in model.parameters() if p.requires_grad]
+    assert all(not torch.equal(p, b) for p, b in zip(trained, others, strict=True))
+
+
+def test_a_frozen_parameter_is_held_fixed_in_the_inner_trajectories():
+    model, br = frozen_after_construction()
+    reference = mlp(4, seed=5)
+    for p, q in zip(reference.parameters(), model.parameters(), strict=True):
+        p.requires_grad_(q.requires_grad)
+    ref = BatchedReptile(reference, mse, 2, sgd(0.1), meta_lr=0.5)  # built with the parameter frozen
+    batch = task_batch(3, 4, 3)
+    br.step(batch)
+    ref.step(batch)
+    for a, b in zip(model.parameters(), reference.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_parameter_unfrozen_after_construction_is_trained():
+    model = mlp(4, seed=6)
+    model[2].bias.requires_grad_(False)
+    br = BatchedReptile(model, mse, 2, sgd(0.1), meta_lr=0.5)
+    model[2].bias.requires_grad_(True)
+    bias = model[2].bias.detach().clone()
+    br.step(task_batch(3, 4, 4))
+    assert not torch.equal(model[2].bias, bias)
+
+
+def test_a_step_with_every_parameter_frozen_is_refused_with_the_model_untouched():
+    model = mlp(4, seed=7)
+    br = BatchedReptile(model, mse, 2, sgd(0.1))
+    model.requires_grad_(False)
+    with pytest.raises(ValueError, match="BatchedReptile needs trainable parameters"):
+        br.step(task_batch(3, 4, 5))
+    assert br.meta_step_count == 0
+
+
+def test_state_saved_before_a_freeze_loads_and_resumes_bit_exactly():
+    factory = functools.partial(torch.optim.Adam, lr=0.01)
+    batches = [task_batch(3, 4, s) for s in range(4)]
+
+    def make(seed=0, frozen=False):
+        model = mlp(4, seed)
+        model[0].bias.requires_grad_(not frozen)
+        return model, BatchedReptile(model, mse, 2, sgd(0.1), meta_optimizer=factory)
+
+    straight, br = make()
+    saved = None
+    for i, b in enumerate(batches):
+        if i == 2:
+            saved = (copy.deepcopy(straight.state_dict()), copy.deepcopy(br.state_dict()))
+            straight[0].bias.requires_grad_(False)
+        br.step(b)
+    resumed, br2 = make(seed=9, frozen=True)  # built over a model with the parameter already frozen
+    resumed.load_state_dict(saved[0])
+    br2.load_state_dict(saved[1])
+    for b in batches[2:]:
+        br2.step(b)
+    for a, b in zip(straight.parameters(), resumed.parameters(), strict=True):
+        assert torch.equal(a, b)

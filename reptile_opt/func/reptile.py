@@ -28,7 +28,7 @@ from .._checks import (
     check_meta_optimizer_factory,
     check_rate,
 )
-from .._wrapper import STATE_VERSION, check_header, check_saved_count, check_saved_optimizer
+from .._state_codec import STATE_VERSION, check_header, check_saved_count, check_saved_optimizer
 from ..errors import NonFiniteError
 from ..functional import all_finite
 from ..lerp_sgd import LerpSGD, apply_meta_step
@@ -123,6 +123,13 @@ def checked_loss(loss_fn: Callable[[Tensor, Tensor], Tensor], prediction: Tensor
 class BatchedReptile:
     """Reptile over K tasks per step, each with its own inner trajectory.
 
+    The meta weights are the model's parameters, updated in place by ``step``, which follows
+    their ``requires_grad`` at every step, as ``ReptileOptimizer`` does: a parameter with
+    ``requires_grad=False`` sits out (held fixed in the inner trajectories, untouched by the
+    meta step), whether it was frozen before or after construction. Low-precision weights
+    (bf16, fp16) are averaged over the tasks in fp32 and rounded once to their dtype, so an
+    inner lr of 0 leaves them bit-identical and β = 1 lands on the rounded mean.
+
     Args:
         model: an ``nn.Module``; its parameters are θ_meta and are updated in place by ``step``.
         loss_fn: ``loss_fn(prediction, target) -> scalar``.
@@ -182,9 +189,9 @@ class BatchedReptile:
         self.engine = engine
         self.chunk_size = chunk_size
         self.randomness = randomness
-        trained = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-        self._names = [n for n, _ in trained]
-        self._params: list[Tensor] = [p for _, p in trained]  # θ_meta, in the meta optimizer's order
+        named = list(model.named_parameters())
+        self._names = [n for n, _ in named]
+        self._params: list[Tensor] = [p for _, p in named]  # θ_meta, in the meta optimizer's order
         groups: list[dict[str, Any]] = [{"params": self._params}]
         self.meta_optimizer = (LerpSGD(groups, lr=meta_lr) if meta_optimizer is None
                                else check_built_meta_optimizer(meta_optimizer(groups), groups))
@@ -214,7 +221,7 @@ class BatchedReptile:
         x, y = check_tasks(batch, "batch")
         check_no_training_batchnorm(self.model, "BatchedReptile")
         # the trained parameters; frozen ones come from the model
-        params = {n: p.detach() for n, p in zip(self._names, self._params, strict=True)}
+        params = {n: p.detach() for n, p in self._trained()}
         buffers = dict(self.model.named_buffers())
         if self.engine == "vmap":
             return self._explore_fn(params, buffers, x, y)
@@ -232,11 +239,14 @@ class BatchedReptile:
         x, y = check_tasks(batch, "batch")
         tasks = x.shape[0]
         chunk = self.chunk_size or tasks
+        trained = self._trained()
+        # the sum over tasks in fp32 at least: a bf16 sum of K trajectories would drift
+        sums = [(n, torch.promote_types(p.dtype, torch.float32)) for n, p in trained]
         total: list[Tensor] = []
         losses = []
         for start in range(0, tasks, chunk):
             explored, loss = self.explore((x[start : start + chunk], y[start : start + chunk]))
-            partial = [explored[n].sum(dim=0) for n in self._names]
+            partial = [explored[n].sum(dim=0, dtype=dtype) for n, dtype in sums]
             total = partial if not total else [t + p for t, p in zip(total, partial, strict=True)]
             losses.append(loss)
         mean_loss = torch.cat(losses).mean().detach()
@@ -245,10 +255,20 @@ class BatchedReptile:
                 f"BatchedReptile: a non-finite inner loss or trajectory reached meta step "
                 f"{self.meta_step_count + 1}; the model is untouched"
             )
-        with torch.no_grad():
-            apply_meta_step(self.meta_optimizer, [self._params], [[t / tasks for t in total]])
+        params = [p for _, p in trained]
+        with torch.no_grad():  # the mean, rounded once to the weights' dtype
+            mean = [(t / tasks).to(p.dtype) for t, p in zip(total, params, strict=True)]
+            apply_meta_step(self.meta_optimizer, [params], [mean])
         self.meta_step_count += 1
         return mean_loss
+
+    def _trained(self) -> list[tuple[str, Tensor]]:
+        """The parameters with ``requires_grad=True`` now, by name; frozen ones sit the step out."""
+        trained = [(n, p) for n, p in zip(self._names, self._params, strict=True) if p.requires_grad]
+        if not trained:
+            raise ValueError(f"Invalid model: BatchedReptile needs trainable parameters, and "
+                             f"{type(self.model).__name__} has none with requires_grad=True")
+        return trained
 
     def state_dict(self) -> dict[str, Any]:
         """The meta optimizer's state and the counter, in the wrappers' versioned format."""
