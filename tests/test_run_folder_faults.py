@@ -144,3 +144,111 @@ def test_a_run_whose_every_update_was_skipped_fails_and_is_not_scored(tmp_path, 
     assert main(["run", "supervised", "--out", str(out), *args]) == 2  # the resume says it again, in one line
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "2 of 2 updates were skipped" in err[0]
+
+
+# ---- the folder's path ----------------------------------------------------------------------------
+@pytest.mark.parametrize("where, error", [("file", "File exists"), ("file/run", "Not a directory")])
+def test_an_out_that_is_a_file_or_under_one_is_named(tmp_path, where, error):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError, match=error) as raised:
+        with RunFolder(tmp_path / where).lock():
+            pass
+    assert raised.value.filename == str(tmp_path / where)
+    assert (tmp_path / "file").read_text() == "x"
+
+
+# ---- metrics.jsonl on resume ----------------------------------------------------------------------
+def interrupted(tmp_path, monkeypatch, name="meta_init", saves=3):
+    """A run stopped like a kill between appending its rows and writing its next checkpoint: the
+    checkpoint counts ``saves`` checkpoints' rows (meta_init: the two meta updates, then the stage
+    boundary), metrics.jsonl holds one update's more."""
+    original, calls = RunFolder.save_checkpoint, []
+
+    def save(self, state):
+        calls.append(state["metrics_lines"])
+        if len(calls) > saves:
+            raise KeyboardInterrupt
+        original(self, state)
+
+    monkeypatch.setattr(RunFolder, "save_checkpoint", save)
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        run(out, name, checkpoint_every=1)
+    monkeypatch.setattr(RunFolder, "save_checkpoint", original)
+    folder = RunFolder(out)
+    lines = folder.metrics.read_text().splitlines()
+    assert len(lines) == calls[-1] > calls[saves - 1]  # rows beyond the checkpoint's count
+    return out, lines
+
+
+def test_a_row_deleted_before_the_checkpoint_is_refused_on_resume(tmp_path, monkeypatch):
+    """The count alone passes ("at least N rows") and the resume would keep a supervised row in
+    the meta row's place: the checkpoint's digest of its rows refuses it."""
+    out, lines = interrupted(tmp_path, monkeypatch)
+    (out / "metrics.jsonl").write_text("".join(line + "\n" for i, line in enumerate(lines) if i != 0))
+    with pytest.raises(RunFolderError, match="metrics.jsonl's first 2 rows are not the ones checkpoint.pt was "
+                                             "written after"):
+        run(out, "meta_init", checkpoint_every=1)
+    assert (out / "metrics.jsonl").read_text().splitlines() == lines[1:]  # left as it was
+
+
+def test_a_doubled_row_is_named_by_its_line(tmp_path, monkeypatch):
+    out, lines = interrupted(tmp_path, monkeypatch)
+    (out / "metrics.jsonl").write_text("".join(line + "\n" for line in [lines[0], *lines]))
+    with pytest.raises(RunFolderError, match=r"line 2 \(stage meta\) is step (\d+) after step \1"):
+        run(out, "meta_init", checkpoint_every=1)
+
+
+def test_an_intact_interrupted_run_resumes_as_an_uninterrupted_one(tmp_path, monkeypatch):
+    out, _ = interrupted(tmp_path, monkeypatch)
+    run(out, "meta_init", checkpoint_every=1)
+    whole = tmp_path / "whole"
+    run(whole, "meta_init", checkpoint_every=1)
+    assert (out / "metrics.jsonl").read_text() == (whole / "metrics.jsonl").read_text()
+
+
+# ---- every reader of a run's weights checks their digest ------------------------------------------
+def damaged_copy(finished, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(finished.path, out)
+    data = bytearray((out / "model.safetensors").read_bytes())
+    data[-8:] = bytes(8 * [7])  # the last tensor's bytes: it parses, and fails its digest
+    (out / "model.safetensors").write_bytes(bytes(data))
+    return out
+
+
+def test_load_weights_refuses_weights_that_fail_their_digest(finished, tmp_path):
+    from depth_recipes.training import build_model, load_weights
+    from depth_recipes.training.run_folder import WeightsFileError
+
+    model = build_model(finished.saved_config())
+    load_weights(model, finished.weights)  # intact: loads
+    out = damaged_copy(finished, tmp_path)
+    with pytest.raises(WeightsFileError, match="model.safetensors is damaged: its contents do not match the digest"):
+        load_weights(model, out / "model.safetensors")
+
+
+def test_load_weights_refuses_a_checkpoint_that_fails_its_digest(tmp_path, monkeypatch):
+    from depth_recipes.training import build_model, load_weights
+    from depth_recipes.training.run_folder import WeightsFileError
+
+    out, _ = interrupted(tmp_path, monkeypatch)
+    model = build_model(RunFolder(out).saved_config())
+    load_weights(model, out / "checkpoint.pt")
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    next(iter(state["model"].values())).add_(1.0)
+    torch.save(state, out / "checkpoint.pt")
+    with pytest.raises(WeightsFileError, match="checkpoint.pt is damaged"):
+        load_weights(model, out / "checkpoint.pt")
+
+
+@pytest.mark.parametrize("target", ["folder", "file"])
+def test_eval_and_export_refuse_weights_that_fail_their_digest(finished, tmp_path, capsys, target):
+    out = damaged_copy(finished, tmp_path)
+    run_arg = str(out if target == "folder" else out / "model.safetensors")
+    for command in (["eval", run_arg, "--data", "synthetic/va"],
+                    ["export-pointcloud", run_arg, "--data", "synthetic/va", "--out", str(tmp_path / "p.ply")]):
+        assert main(command) == 2
+        err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("note: ")]
+        assert len(err) == 1 and "model.safetensors is damaged" in err[0], err
+    assert not (tmp_path / "p.ply").exists()

@@ -112,9 +112,30 @@ def _append_rows(path: Path, rows: list[dict]) -> None:
     """Append JSON rows (strict JSON: a non-finite value as null) and fsync them."""
     if rows:
         with open(path, "a") as f:
-            f.writelines(json.dumps(finite_or_null(r), allow_nan=False) + "\n" for r in rows)
+            f.writelines(_row_line(r) for r in rows)
             f.flush()
             os.fsync(f.fileno())
+
+
+def _row_line(row: Any) -> str:
+    """A row of a .jsonl file as written (strict JSON: a non-finite value as null)."""
+    return json.dumps(finite_or_null(row), allow_nan=False) + "\n"
+
+
+def _step_gap(rows: list[Any]) -> str | None:
+    """Where a stage's update rows (``eval`` rows aside) skip a step: a stage counts from 0 by
+    one step size (its first row's step), so a deleted row leaves a gap; None where none does."""
+    stage, size, last = None, 0, 0
+    for number, row in enumerate(rows, 1):
+        if not isinstance(row, dict) or row.get("stage") == "eval" or not isinstance(row.get("step"), int):
+            continue
+        if row.get("stage") != stage:
+            stage, size, last = row.get("stage"), row["step"], 0
+        if row["step"] != last + size:
+            return (f"line {number} (stage {stage}) is step {row['step']} after step {last}, where the stage "
+                    f"counts by {size}: a row is missing or doubled")
+        last = row["step"]
+    return None
 
 
 def _read_rows(path: Path) -> list[tuple[str, Any]]:
@@ -218,6 +239,7 @@ class RunFolder:
         self.weights = self.path / "model.safetensors"
         self.machine = self.path / "machine.jsonl"
         self._metric_rows: int | None = None  # metrics.jsonl's rows, once counted (append_metrics)
+        self._metric_hash: Any = None  # and the running digest of those rows (metrics_digest)
 
     @property
     def finished(self) -> bool:
@@ -278,11 +300,12 @@ class RunFolder:
         """Hold the folder's lock (``.run.lock``, flock) or refuse at once: one writer per folder.
         Yields whether this call created the folder: of two processes that start on one fresh
         folder, the one refused the lock owns nothing there, whichever of them made the folder."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self.path.mkdir()
+            self.path.mkdir(parents=True)  # a path under a file: NotADirectoryError, naming it
             created = True
         except FileExistsError:
+            if not self.path.is_dir():
+                raise  # --out names a file: "File exists", naming it
             created = False
         with open(self.path / LOCK_NAME, "a+") as handle:
             try:
@@ -308,7 +331,7 @@ class RunFolder:
         one that does not parse, or (``validate``) is not as the trainer writes it (``stage``,
         ``epoch``, ``step``, an update's ``loss``; numbers finite or null), naming the line and field."""
         rows = _read_rows(self.metrics)
-        self._metric_rows = len(rows)
+        self._count_rows([row for _, row in rows])
         if validate:  # after every row parsed: a row that is not JSON is named first
             for where, row in rows:
                 check_fields(row, where, METRICS_FIELDS, required=("stage", "epoch", "step") + (
@@ -321,20 +344,50 @@ class RunFolder:
         if self._metric_rows is None:
             self.read_metrics(validate=False)
         _append_rows(self.metrics, rows)
+        for row in rows:
+            self._metric_hash.update(_row_line(row).encode())
         self._metric_rows = (self._metric_rows or 0) + len(rows)
         return self._metric_rows
 
-    def truncate_metrics(self, lines: int) -> None:
-        """Keep the first ``lines`` rows: a killed run's rows after its last checkpoint are logged
-        again. Fewer rows than the checkpoint counted means rows were lost: refused."""
+    def _count_rows(self, rows: list[Any]) -> None:
+        self._metric_rows = len(rows)
+        self._metric_hash = hashlib.sha256()
+        for row in rows:
+            self._metric_hash.update(_row_line(row).encode())
+
+    def metrics_digest(self) -> str:
+        """SHA-256 of the rows in metrics.jsonl (as written): a checkpoint stores it, and a resume
+        checks that the rows it keeps are those the checkpoint was written after."""
+        if self._metric_hash is None:
+            self.read_metrics(validate=False)
+        return str(self._metric_hash.hexdigest())
+
+    def verify_metrics(self, lines: int, digest: str | None = None) -> list[dict]:
+        """The first ``lines`` rows, refused where they are not the rows a checkpoint was written
+        after: fewer of them, a gap in a stage's steps (a row deleted or doubled), or (``digest``:
+        the checkpoint's `metrics_digest`) any other change."""
         rows = self.read_metrics()
         if len(rows) < lines:
             raise RunFolderError(f"{self.metrics} holds {len(rows)} rows, but {self.checkpoint.name} was written "
                                  f"after {lines}: rows were lost (the file was shortened or deleted); restore it, "
                                  "or delete the folder to train again")
-        atomic_write_text(self.metrics, "".join(json.dumps(finite_or_null(r), allow_nan=False) + "\n"
-                                                for r in rows[:lines]))
-        self._metric_rows = lines
+        kept = rows[:lines]
+        gap = _step_gap(kept)
+        if gap is None and digest is not None:
+            self._count_rows(kept)
+            if self.metrics_digest() != digest:
+                gap = "they differ from those it was written after (edited, reordered or replaced)"
+        if gap is not None:
+            raise RunFolderError(f"{self.metrics}'s first {lines} rows are not the ones {self.checkpoint.name} was "
+                                 f"written after: {gap}; restore the file, or delete the folder to train again")
+        return kept
+
+    def truncate_metrics(self, lines: int, digest: str | None = None) -> None:
+        """Keep the first ``lines`` rows (`verify_metrics` checks them): a killed run's rows after
+        its last checkpoint are logged again."""
+        kept = self.verify_metrics(lines, digest)
+        atomic_write_text(self.metrics, "".join(_row_line(r) for r in kept))
+        self._count_rows(kept)
 
     # ---- machine.jsonl ------------------------------------------------------------------------
     def record_machine(self, row: dict) -> None:
@@ -462,18 +515,27 @@ class RunFolder:
 
 
 def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
-    """Load ``model.safetensors``, a ``checkpoint.pt`` (its ``"model"``) or a saved state_dict."""
+    """Load ``model.safetensors``, a ``checkpoint.pt`` (its ``"model"``) or a saved state_dict;
+    a run's file whose contents do not match its stored digest is refused (`WeightsFileError`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"Weights file not found: {path}")
     try:
         if path.suffix == ".safetensors":
+            with safe_open(str(path), "pt") as f:
+                digest = json.loads((f.metadata() or {}).get("run", "{}")).get("digest")
             state = load_file(str(path))
+            stored = state
         else:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            state = state.get("model", state) if isinstance(state, dict) else state
+            stored = torch.load(path, map_location="cpu", weights_only=True)
+            digest = stored.pop("digest", None) if isinstance(stored, dict) else None
+            state = stored.get("model", stored) if isinstance(stored, dict) else stored
     except Exception as error:  # truncated or foreign
         raise WeightsFileError(f"Could not load weights from {path}: {str(error).splitlines()[0]}") from error
+    # A run's files carry a digest (of the tensors, of the whole checkpoint): damaged ones are refused.
+    if isinstance(digest, str) and digest != state_digest(stored):
+        raise WeightsFileError(f"{path} is damaged: its contents do not match the digest stored with them "
+                               "(the file was edited or corrupted); restore it or train the run again")
     try:
         model.load_state_dict(state)
     except Exception as error:  # another encoder's weights: the model's keys and shapes differ

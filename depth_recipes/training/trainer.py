@@ -187,8 +187,8 @@ class Trainer:
         checkpoint = self.run.load_checkpoint()
         if checkpoint is not None:
             self.run.check_saved(checkpoint.get("config"), self.config, self.run.checkpoint)
-            if self.rank == 0 and len(self.run.read_metrics()) < checkpoint["metrics_lines"]:
-                self.run.truncate_metrics(checkpoint["metrics_lines"])  # refuses, naming the file
+            if self.rank == 0:  # rows lost or changed: refused before anything is written
+                self.run.verify_metrics(checkpoint["metrics_lines"], checkpoint.get("metrics_digest"))
         seed_everything(self.config.seed)
         train_data = create_train_dataset(self.config) if checkpoint is None or \
             checkpoint["progress"]["stage"] < len(self.stages) else None
@@ -217,7 +217,7 @@ class Trainer:
             if checkpoint.get("cuda_rng") is not None and self.device.type == "cuda":
                 torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
             if self.rank == 0:
-                self.run.truncate_metrics(checkpoint["metrics_lines"])
+                self.run.truncate_metrics(checkpoint["metrics_lines"], checkpoint.get("metrics_digest"))
         elif self.run.metrics.exists() and self.rank == 0:
             self.run.truncate_metrics(0)  # rows of a run killed before its first checkpoint
         self.logger = MetricsLogger(self.run, rank=self.rank)
@@ -282,6 +282,7 @@ class Trainer:
             "rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
             "metrics_lines": lines,
+            "metrics_digest": self.run.metrics_digest(),  # of those rows: a resume checks them
             "config": config_to_yaml(self.config),  # the folder's identity travels with its state
         })
 
