@@ -6,13 +6,18 @@ centred away from zero. For each comparison this module gives
 
 * the mean paired difference and its relative size (percent of the baseline's mean; for
   percentages such as δ1 the difference itself, in percentage points),
-* a bootstrap confidence interval of the mean difference (percentile method, seeded: the same
-  numbers every time),
-* the paired t-test's p-value and, as a check that does not assume normality, the Wilcoxon
-  signed-rank test's (with 5 pairs its smallest two-sided p is 0.0625: it cannot reach 0.05),
+* the paired Student-t confidence interval of the mean difference (mean ± t(1 − α/2, n − 1) ×
+  sd / √n): the interval the paired t-test's p belongs to, so it excludes zero exactly where that
+  test's p < α,
+* the paired t-test's p-value and, as checks that do not assume normality, the exact sign-flip
+  permutation test's (every one of the 2ⁿ sign patterns up to `EXACT_SIGN_FLIPS` pairs, a seeded
+  Monte Carlo sample above) and the Wilcoxon signed-rank test's; with 5 pairs neither of these can
+  go below 0.0625, so neither can reach 0.05,
 * the effect size d_z = mean / sd of the differences,
 * the smallest difference the paired t-test would detect with a given power at this n and this
   spread (`PairedComparison.detectable`): what a "no difference shown" can rule out,
+* `verdict`: what an interval says about zero and about the paper's Δ, in the words the tables and
+  docs use,
 
 and `holm` adjusts a table's p-values for multiplicity (Holm's step-down method, which
 controls the family-wise error rate). With no spread in the differences (all seeds agree
@@ -27,16 +32,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PairedComparison", "paired_comparison", "holm", "PERCENT_METRICS"]
+__all__ = ["PairedComparison", "paired_comparison", "sign_flip_pvalue", "verdict", "holm", "PERCENT_METRICS",
+           "EXACT_SIGN_FLIPS"]
 
 # Metrics that are percentages: their change is reported in percentage points, not relative.
 PERCENT_METRICS = ("delta1", "delta2", "delta3")
 """The metrics that are fractions: their changes are reported in percentage points, not relative."""
 
+EXACT_SIGN_FLIPS = 16
+"""Up to this many pairs the sign-flip p enumerates all 2ⁿ sign patterns; above, a seeded sample."""
+
 
 @dataclass(frozen=True)
 class PairedComparison:
-    """``method − baseline`` over ``n`` paired seeds (lower is better for errors)."""
+    """``method − baseline`` over ``n`` paired seeds (lower is better for errors); ``ci_low`` and
+    ``ci_high`` bound the paired Student-t interval of the mean difference."""
 
     n: int
     mean_diff: float
@@ -48,6 +58,8 @@ class PairedComparison:
     effect_size: float | None  # d_z; None when the differences have no spread
     points: bool = False  # the metric is a percentage: changes are in percentage points
     spread: float = 0.0  # standard deviation of the paired differences (ddof = 1)
+    p_perm: float | None = None  # sign-flip permutation test, two-sided; None where p_t is
+    confidence: float = 0.95  # the interval's level
 
     def change(self, value: float | None = None) -> float:
         """``value`` (default: the mean difference) as a change: % of the baseline, or percentage
@@ -64,6 +76,10 @@ class PairedComparison:
     def excludes_zero(self) -> bool:
         """The confidence interval lies on one side of zero."""
         return self.ci_low > 0 or self.ci_high < 0
+
+    def verdict(self, paper: float | None = None) -> str:
+        """`verdict` of this interval, in the units of `change` (``paper``: the paper's Δ in them)."""
+        return verdict(self.change(self.ci_low), self.change(self.ci_high), paper)
 
     def detectable(self, power: float = 0.8, alpha: float = 0.05) -> float | None:
         """The smallest true mean difference (in the metric's units, like ``mean_diff``) that a
@@ -121,6 +137,8 @@ def _pairs(method: Mapping | Sequence, baseline: Mapping | Sequence) -> tuple[np
 def paired_comparison(method: Mapping | Sequence, baseline: Mapping | Sequence, *, metric: str = "",
                       confidence: float = 0.95, resamples: int = 10_000, seed: int = 0) -> PairedComparison:
     """Compare ``method`` with ``baseline`` seed by seed (mappings are paired by their keys).
+    ``confidence``: the interval's level; ``resamples`` and ``seed``: the sign-flip test's Monte
+    Carlo sample above `EXACT_SIGN_FLIPS` pairs.
 
     >>> c = paired_comparison({0: 0.30, 1: 0.31, 2: 0.29}, {0: 0.33, 1: 0.33, 2: 0.32})
     >>> round(c.mean_diff, 3), c.n
@@ -137,18 +155,80 @@ def paired_comparison(method: Mapping | Sequence, baseline: Mapping | Sequence, 
     n, mean = diff.size, float(diff.mean())
     spread = float(diff.std(ddof=1)) if n > 1 else 0.0
     if n > 1 and spread > 1e-12 * max(1.0, abs(mean)):
-        rng = np.random.default_rng(seed)
-        means = diff[rng.integers(0, n, size=(resamples, n))].mean(axis=1)
-        tail = 100 * (1 - confidence) / 2
-        low, high = (float(v) for v in np.percentile(means, [tail, 100 - tail]))
+        half = float(stats.t.ppf(0.5 + confidence / 2, n - 1)) * spread / math.sqrt(n)
+        low, high = mean - half, mean + half
         p_t = float(stats.ttest_rel(a, b).pvalue)
         p_w = float(stats.wilcoxon(diff).pvalue) if np.count_nonzero(diff) else None
+        p_perm: float | None = sign_flip_pvalue(diff, resamples=resamples, seed=seed)
         effect = mean / spread
     else:  # one pair, or every seed the same difference: no interval, no test
         low = high = mean
-        p_t = p_w = effect = None
+        p_t = p_w = p_perm = effect = None
     return PairedComparison(n, mean, low, high, float(b.mean()), p_t, p_w, effect, metric in PERCENT_METRICS,
-                            spread)
+                            spread, p_perm, confidence)
+
+
+def sign_flip_pvalue(diff: Sequence[float] | np.ndarray, *, resamples: int = 10_000, seed: int = 0) -> float:
+    """The two-sided sign-flip permutation p of paired differences ``diff``: under "no effect" each
+    difference is as likely negative as positive, so p is the share of the 2ⁿ sign patterns whose
+    |sum| is at least the observed |sum| (for a fixed sum of squares, the t statistic's order).
+    Exact up to `EXACT_SIGN_FLIPS` pairs; above, ``resamples`` random patterns (seeded), counted
+    with the observed one, (1 + hits) / (1 + resamples), which never gives 0.
+
+    >>> sign_flip_pvalue([-0.03, -0.02, -0.01, -0.04, -0.01])  # 5 pairs, all one sign: 2 of 32
+    0.0625
+    """
+    values = np.asarray(diff, dtype=float)
+    if values.ndim != 1 or values.size == 0 or not np.isfinite(values).all():
+        raise ValueError(f"Invalid diff: {diff!r} (a non-empty sequence of finite differences)")
+    if resamples < 1:
+        raise ValueError(f"Invalid resamples: {resamples}")
+    observed = abs(float(values.sum()))
+    tolerance = 1e-12 * max(1.0, float(np.abs(values).sum()))  # sums equal up to rounding count as equal
+    n = values.size
+    if n <= EXACT_SIGN_FLIPS:
+        patterns = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1  # every sign pattern, one per row
+        sums = np.abs((1 - 2 * patterns) @ values)
+        return float(np.count_nonzero(sums >= observed - tolerance)) / 2 ** n
+    rng = np.random.default_rng(seed)
+    hits = 0
+    for start in range(0, resamples, 4096):  # in chunks: resamples x n signs at once can be large
+        signs = rng.choice((-1.0, 1.0), size=(min(4096, resamples - start), n))
+        hits += int(np.count_nonzero(np.abs(signs @ values) >= observed - tolerance))
+    return (1 + hits) / (1 + resamples)
+
+
+def verdict(low: float, high: float, paper: float | None = None) -> str:
+    """What the interval [``low``, ``high``] of a difference (treated − baseline) says about zero
+    and, where given, about ``paper`` (the paper's Δ, in the same units):
+
+    * it covers 0 and the paper's Δ: "not shown: cannot rule out the paper's Δ (nor no difference)";
+    * it covers 0 only: "no difference shown; rules out the paper's Δ" ("no difference shown"
+      without a paper's Δ);
+    * it excludes 0: "lower" or "higher", then "the paper's Δ lies inside the interval", or
+      "by more/less than the paper's Δ; rules out the paper's Δ" (on the paper's side of 0), or
+      "rules out the paper's Δ" (on the other side).
+
+    >>> verdict(-10.8, 20.1, -4.3)
+    "not shown: cannot rule out the paper's Δ (nor no difference)"
+    """
+    if not low <= high:
+        raise ValueError(f"Invalid interval: [{low}, {high}]")
+    covers_zero = low <= 0 <= high
+    covers_paper = paper is not None and low <= paper <= high
+    if covers_zero and covers_paper:
+        return "not shown: cannot rule out the paper's Δ (nor no difference)"
+    if covers_zero:
+        return "no difference shown" + ("; rules out the paper's Δ" if paper is not None else "")
+    side = "lower" if high < 0 else "higher"
+    if paper is None:
+        return side
+    if covers_paper:
+        return f"{side}; the paper's Δ lies inside the interval"
+    if paper != 0 and (paper < 0) == (high < 0):  # on the paper's side of zero: beyond it, or short of it
+        beyond = high < paper if paper < 0 else low > paper
+        return f"{side}, by {'more' if beyond else 'less'} than the paper's Δ; rules out the paper's Δ"
+    return f"{side}; rules out the paper's Δ"
 
 
 def holm(pvalues: Sequence[float | None]) -> list[float | None]:

@@ -96,15 +96,23 @@ def compare_grids(capsys, *args: str) -> dict[str, str]:
 
 
 def test_compare_grids_reproduces_the_results_page_from_the_archived_grid(capsys):
-    # examples/compare_grids.py on the committed Tables 2-3 grid gives docs/results.md's numbers.
+    # examples/compare_grids.py on the committed Tables 2-3 grid gives docs/results.md's numbers:
+    # the paired-t interval, the seeds where +Meta is worse and the power column.
+    import re
+
     grid = ROOT / "docs" / "grids" / "bench_tables23" / "results.csv"
-    lines = compare_grids(capsys, f"{grid}:meta_init", f"{grid}:dsl_matched")
-    assert "+12.4% [+0.8, +24.5], worse 4/5, p_t 0.14" in lines["resnet18, synthetic/hm3d → synthetic/nyu"]
-    assert "80 % power at ±25.5%" in lines["resnet18, synthetic/hm3d → synthetic/nyu"]  # the page's "25–34 %"
     page = (ROOT / "docs" / "results.md").read_text()
-    assert "+12.4 % [+0.8, +24.5]" in page and "25–34 % (against the matched DSL)" in page
-
-
+    for baseline in ("dsl", "dsl_matched"):
+        lines = compare_grids(capsys, f"{grid}:meta_init", f"{grid}:{baseline}")
+        for test in ("va", "nyu", "replica"):
+            line = lines[f"resnet18, synthetic/hm3d → synthetic/{test}"]
+            delta, worse, p_t, power = re.search(
+                r"; ([+-][\d.]+% \[[+-][\d.]+, [+-][\d.]+\])\*?, worse (\d+/\d+), p_t ([\d.]+), .*power at ±([\d.]+)%",
+                line).groups()
+            shown = delta.replace("%", " %").replace("-", "−")
+            assert f"{shown} | {worse}, {p_t}" in page or f"{shown}\\* | {worse}, {p_t}" in page, line
+            if baseline == "dsl":
+                assert f"{shown} | ±{power} %" in page, line  # "What the intervals say": its power column
 def test_compare_grids_pairs_within_a_train_set_and_over_shared_seeds(capsys, tmp_path):
     # Table 1's grid trains on two sets: their rows of one seed must not overwrite each other.
     grid = tmp_path / "results.csv"
@@ -144,3 +152,87 @@ def test_detectable_difference_shrinks_with_seeds_and_needs_a_spread():
         few.detectable(power=0.04)
     with pytest.raises(ValueError, match="Invalid alpha"):
         few.detectable(alpha=1.0)
+
+
+# ---- the reported interval, the sign-flip test and the verdict words ---------------------------
+@given(st.lists(st.floats(-1.0, 1.0, allow_subnormal=False), min_size=2, max_size=20),
+       st.sampled_from([0.8, 0.9, 0.95, 0.99]))
+def test_the_interval_is_the_paired_t_interval_of_the_mean_difference(diffs, confidence):
+    from scipy import stats
+
+    base = np.linspace(1.0, 2.0, len(diffs))
+    c = paired_comparison(base + np.asarray(diffs), base, confidence=confidence)
+    if c.p_t is None:  # no spread: the interval is the one difference
+        assert c.ci_low == c.ci_high == pytest.approx(c.mean_diff)
+        return
+    diff = (base + np.asarray(diffs)) - base
+    low, high = stats.t.interval(confidence, len(diff) - 1, loc=diff.mean(), scale=stats.sem(diff))
+    assert (c.ci_low, c.ci_high) == pytest.approx((low, high), rel=1e-9, abs=1e-12)
+    expected = stats.ttest_rel(base + np.asarray(diffs), base).confidence_interval(confidence)
+    assert (c.ci_low, c.ci_high) == pytest.approx((expected.low, expected.high), rel=1e-9, abs=1e-12)
+    if confidence == 0.95 and abs(c.p_t - 0.05) > 1e-9:  # the interval and the test agree
+        assert c.excludes_zero() == (c.p_t < 0.05)
+
+
+def brute_force_sign_flip(diff: np.ndarray) -> float:
+    import itertools
+
+    observed = abs(diff.sum())
+    flips = [abs(sum(s * d for s, d in zip(signs, diff, strict=True)))
+             for signs in itertools.product((1.0, -1.0), repeat=len(diff))]
+    return sum(f >= observed - 1e-12 * max(1.0, observed) for f in flips) / len(flips)
+
+
+@given(st.lists(st.floats(-1.0, 1.0, allow_subnormal=False), min_size=2, max_size=9))
+def test_the_sign_flip_p_is_an_exact_enumeration_for_small_n(diffs):
+    base = np.full(len(diffs), 3.0)
+    c = paired_comparison(base + np.asarray(diffs), base)
+    if c.p_t is None:
+        assert c.p_perm is None
+        return
+    assert c.p_perm == pytest.approx(brute_force_sign_flip((base + np.asarray(diffs)) - base))
+
+
+def test_the_sign_flip_p_at_five_pairs_cannot_go_below_one_in_sixteen():
+    c = paired_comparison([0.30, 0.28, 0.33, 0.31, 0.29], [0.33, 0.30, 0.34, 0.35, 0.30])
+    assert c.p_perm == pytest.approx(2 / 32)  # all five one sign: only these two of 32 flips are as extreme
+
+
+def test_the_sign_flip_p_above_sixteen_pairs_is_a_seeded_monte_carlo_estimate():
+    diff = np.random.default_rng(3).normal(0.3, 1.0, size=18)
+    base = np.full(18, 5.0)
+    c = paired_comparison(base + diff, base, resamples=20_000)
+    exact = brute_force_sign_flip(base + diff - base)
+    assert 0 < c.p_perm <= 1 and c.p_perm == pytest.approx(exact, abs=0.01)
+    assert paired_comparison(base + diff, base, resamples=20_000) == c  # seeded
+    assert paired_comparison(base + diff, base, resamples=20_000, seed=1).p_perm != c.p_perm
+
+
+@pytest.mark.parametrize(("low", "high", "paper", "words", "not_words"), [
+    (-5.0, 8.0, -4.3, "cannot rule out the paper's Δ", "rules out"),  # covers 0 and the paper's Δ
+    (-3.0, 8.0, None, "no difference shown", "paper"),
+    (-3.0, 8.0, -12.7, "no difference shown; rules out the paper's Δ", "cannot"),  # covers 0 only
+    (1.0, 9.0, -4.3, "higher; rules out the paper's Δ", "cannot"),  # excludes both, on the other side
+    (-9.0, -1.0, -4.3, "lower; the paper's Δ lies inside the interval", "rules out"),
+    (-20.0, -15.0, -4.3, "lower, by more than the paper's Δ; rules out the paper's Δ", "cannot"),
+    (-3.0, -1.0, -4.3, "lower, by less than the paper's Δ; rules out the paper's Δ", "cannot"),
+    (-9.0, -1.0, None, "lower", "paper"),
+])
+def test_the_verdict_follows_the_interval_s_relation_to_zero_and_to_the_paper(low, high, paper, words,
+                                                                             not_words):
+    from depth_recipes.stats import verdict
+
+    said = verdict(low, high, paper)
+    assert words in said and not_words not in said
+
+
+@given(st.floats(-30, 30), st.floats(0.01, 30), st.one_of(st.none(), st.floats(-20, 20)))
+def test_the_verdict_says_rules_out_exactly_where_the_interval_excludes_the_paper_s_delta(low, width, paper):
+    from depth_recipes.stats import verdict
+
+    high = low + width
+    said = verdict(low, high, paper)
+    covers_zero, covers_paper = low <= 0 <= high, paper is not None and low <= paper <= high
+    assert ("rules out the paper's Δ" in said) == (paper is not None and not covers_paper)
+    assert ("cannot rule out the paper's Δ" in said) == (covers_zero and covers_paper)
+    assert ("no difference shown" in said) == (covers_zero and not covers_paper)
