@@ -13,26 +13,67 @@ meta-iteration instead of DDP's one per inner step: L× fewer, of the same size.
 
 from __future__ import annotations
 
+import enum
 import sys
 from collections.abc import Sequence
+from typing import Final
 
 import torch
 import torch.distributed as dist
 from torch import Tensor
 from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
 
-__all__ = ["all_reduce_mean", "any_rank", "check_process_group"]
+__all__ = ["SYNCED", "Synced", "all_reduce_mean", "any_rank", "check_process_group"]
 
 
-def check_process_group(process_group: object) -> None:
-    """A ``torch.distributed`` ProcessGroup (``dist.group.WORLD`` after init), else TypeError."""
+class Synced(enum.Enum):
+    """The type of ``SYNCED``, ``process_group``'s default."""
+
+    SYNCED = "synced"
+
+    def __repr__(self) -> str:
+        return "SYNCED"
+
+
+SYNCED: Final = Synced.SYNCED
+"""``process_group``'s default, synced mode: communication is left to the loop (DDP).
+
+A default of its own rather than None because ``torch.distributed.group.WORLD`` is None until
+``init_process_group`` has run: a ``process_group=dist.group.WORLD`` given too early must not
+read as the default.
+"""
+
+
+def check_process_group(process_group: object) -> dist.ProcessGroup | None:
+    """``process_group`` as the wrapper keeps it: None for synced mode, else the group.
+
+    ``SYNCED`` (the default) is None; a ``torch.distributed`` ProcessGroup is itself. None is
+    accepted once ``init_process_group`` has run (synced mode) and refused before, where it is
+    what ``dist.group.WORLD`` is: local mode would silently be off.
+
+    Raises:
+        ValueError: None before ``init_process_group``.
+        TypeError: anything else.
+    """
+    if process_group is SYNCED:
+        return None
     if not dist.is_available():
         raise RuntimeError("Invalid process_group: torch.distributed is not available in this build")
+    if process_group is None:
+        if dist.is_initialized():
+            return None
+        raise ValueError(
+            "Invalid process_group: None, which is what torch.distributed.group.WORLD is before "
+            "init_process_group has run, so local mode would silently be off: call "
+            "torch.distributed.init_process_group first, or leave process_group out for synced mode"
+        )
     if not isinstance(process_group, dist.ProcessGroup):
         raise TypeError(
             f"Invalid process_group: {process_group!r} (expected a torch.distributed ProcessGroup, "
-            "e.g. torch.distributed.group.WORLD once init_process_group has run, or None)"
+            "e.g. torch.distributed.group.WORLD once init_process_group has run, or leave it out "
+            "for synced mode)"
         )
+    return process_group
 
 
 @torch.no_grad()

@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader, DistributedSampler, TensorDataset
 
 import reptile_opt
 from reptile_opt import FineGrainedTasks, ReptileOptimizer
+from reptile_opt.distributed import SYNCED, check_process_group
 from reptile_opt.functional import reptile_update
 
 pytestmark = pytest.mark.xdist_group("distributed")  # its module fixture is built once: one worker runs it
@@ -249,6 +250,23 @@ def test_process_group_is_checked_before_anything_changes():
     net = model()
     with pytest.raises(TypeError, match="Invalid process_group: 'world'"):
         ReptileOptimizer(torch.optim.SGD(net.parameters(), lr=0.1), 2, process_group="world")
+
+
+def test_world_before_init_process_group_is_refused_naming_the_mistake():
+    assert not dist.is_initialized()
+    assert check_process_group(SYNCED) is None  # the default: synced mode
+    with pytest.raises(ValueError, match=r"Invalid process_group: None, which is what "
+                                         r"torch\.distributed\.group\.WORLD is before init_process_group"):
+        check_process_group(dist.group.WORLD)
+
+
+def test_none_once_init_process_group_has_run_is_synced_mode(tmp_path):
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'init'}", rank=0, world_size=1)
+    try:
+        assert check_process_group(None) is None
+        assert check_process_group(dist.group.WORLD) is dist.group.WORLD
+    finally:
+        dist.destroy_process_group()
 
 
 # --- GradientAccumulation under DDP: one all-reduce per window ---------------------------------
