@@ -6,10 +6,21 @@ after the blocks it continues, in their namespace. A snippet that shows only the
 change in the reader's own loop is preceded by a prelude, an HTML comment that the page does not
 render: ``<!-- prelude: what it stands for`` on its first line, then the code that makes the
 reader's objects, then ``-->``; the test runs the prelude, then the block, in one namespace.
-Blocks run in a temporary working folder. The archived grids (docs/grids/) hold no pages.
+A block preceded by ``<!-- file: NAME -->`` is the content of a file the page names: the test
+writes it to NAME in the working folder (and runs it), so the blocks that continue it can
+import or name that file. Blocks run in a temporary working folder that links the repository's
+``examples/``, as from the repository's root. The archived grids (docs/grids/) hold no pages.
+
+The examples gallery (docs/examples.md) shows each script as a ``bash`` block with one
+``python examples/...`` command, then a ``text`` block with what it prints; the test runs the
+command in this process and compares the lines, numbers aside. A ``…`` line ends a cut output
+(the lines above it are compared). The scripts that train run with fewer iterations (SHORTER).
 """
 
 import re
+import runpy
+import shlex
+import sys
 import textwrap
 from pathlib import Path
 
@@ -19,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted(p for p in (ROOT / "docs").rglob("*.md")
                                      if "grids" not in p.relative_to(ROOT / "docs").parts)]
 MARKER = "<!-- continues -->"
+FILE_MARKER = re.compile(r"<!-- file: ([\w./-]+) -->")
 PRELUDE = re.compile(r"<!-- prelude:[^\n]*\n(.*?)^-->\s*$", flags=re.S | re.M)
 FENCE = re.compile(r"^([ \t]*)```python[ \t]*\n(.*?)^\1```", flags=re.S | re.M)  # indented ones too
 
@@ -46,14 +58,25 @@ def chains(page: Path) -> list[tuple[int, list[tuple[int, str]]]]:
     return runs
 
 
+def file_of(page: Path, line: int) -> str | None:
+    """The file name a ``<!-- file: NAME -->`` line right above the fence at ``line`` gives."""
+    above = [s.strip() for s in page.read_text().splitlines()[:line - 1] if s.strip()]
+    match = FILE_MARKER.fullmatch(above[-1]) if above else None
+    return match.group(1) if match else None
+
+
 CASES = [(page, run) for page in PAGES for _, run in chains(page)]
 
 
 @pytest.mark.parametrize("page, run", CASES, ids=[f"{p.name}:{run[0][0]}" for p, run in CASES])
 def test_python_blocks_run(page, run, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    (tmp_path / "examples").symlink_to(ROOT / "examples")
     namespace: dict = {"__name__": "__docs__"}
     for line, source in run:
+        if name := file_of(page, line):
+            (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+            (tmp_path / name).write_text(source)
         # Padding keeps tracebacks pointing at the page's own line numbers.
         exec(compile("\n" * line + source, str(page), "exec"), namespace)
 
@@ -75,3 +98,69 @@ def test_a_prelude_runs_before_its_block(tmp_path):
     for number, source in run:
         exec(compile("\n" * number + source, str(page), "exec"), namespace)
     assert namespace["out"] == 4
+
+
+def test_a_file_block_is_named(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("Save it:\n\n<!-- file: mod.py -->\n\n```python\nX = 1\n```\n\n```python\ny = 2\n```\n")
+    assert [file_of(page, line) for _, run in chains(page) for line, _ in run] == ["mod.py", None]
+
+
+GALLERY = ROOT / "docs" / "examples.md"
+COMMAND = re.compile(r"^```bash\n(python examples/[^\n]+)\n```\s*\n```text\n(.*?)^```", flags=re.S | re.M)
+NUMBER = re.compile(r"[-+−]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+# The scripts that train: fewer iterations, and the test is slow. Their numbers change, not their lines.
+SHORTER = {
+    "few_shot_regression.py": ["--iterations", "10"],
+    "sine_func_comparison.py": ["--iterations", "5"],
+    "pilot_bench.py": ["data.train_limit=16", "data.test_limit=8", "data.size=[32,32]"],
+}
+
+
+def gallery() -> list[tuple[list[str], list[str]]]:
+    """(argv, the lines shown) for every command of the examples gallery."""
+    return [(shlex.split(command)[1:], output.splitlines()) for command, output in COMMAND.findall(GALLERY.read_text())]
+
+
+def shape(lines: list[str]) -> list[str]:
+    """The lines with every number replaced by #, and runs of blanks (padding) by one."""
+    return [" ".join(NUMBER.sub("#", line).split()) for line in lines]
+
+
+def test_every_example_script_is_in_the_gallery():
+    text = GALLERY.read_text()
+    assert [s.name for s in sorted((ROOT / "examples").glob("*.py")) if f"### `{s.name}`" not in text] == []
+    shown = {Path(argv[0]).name for argv, _ in gallery()}
+    # own_model.py is a module (a python block builds it); sine_tasks.py is what the sine scripts import.
+    assert shown | {"own_model.py", "sine_tasks.py"} == {s.name for s in (ROOT / "examples").glob("*.py")}
+
+
+GALLERY_CASES = [pytest.param(argv, shown, id=Path(argv[0]).name,
+                              marks=[pytest.mark.slow] if Path(argv[0]).name in SHORTER else [])
+                 for argv, shown in gallery()]
+
+
+@pytest.mark.parametrize("argv, shown", GALLERY_CASES)
+def test_an_example_prints_what_the_gallery_shows(argv, shown, tmp_path, monkeypatch, capsys):
+    torch = pytest.importorskip("torch")
+    monkeypatch.chdir(tmp_path)
+    for folder in ("examples", "docs"):
+        (tmp_path / folder).symlink_to(ROOT / folder)
+    monkeypatch.setattr(sys, "path", list(sys.path))          # the sine scripts prepend examples/
+    monkeypatch.setattr(sys, "argv", argv + SHORTER.get(Path(argv[0]).name, []))
+    threads = torch.get_num_threads()                            # the scripts take one thread
+    try:
+        runpy.run_path(argv[0], run_name="__main__")
+    finally:
+        torch.set_num_threads(threads)
+    printed = capsys.readouterr().out.splitlines()
+    cut = shown[-1:] == ["…"]
+    expected = shape(shown[:-1] if cut else shown)
+    got = shape(printed[:len(expected)] if cut else printed)
+    assert got == expected, f"{' '.join(argv)} printed:\n" + "\n".join(printed)
+
+
+def test_a_gallery_output_compares_numbers_aside():
+    shown = shape(["plain    trained in  75.2s", "m=+1.0%, s=24.3%, n_plug=>200 "])
+    assert shown == shape(["plain    trained in 175.2s", "m=-1.5%, s=4.3%, n_plug=>3"])
+    assert shown == ["plain trained in #s", "m=#%, s=#%, n_plug=>#"]
