@@ -59,7 +59,7 @@ plugins:
             # a "Bases:" line would name a class the reference does not document.
             show_bases: false
 
-# Broken links are errors (strict); a page not yet in the nav is not (pages land concurrently).
+# Broken links are errors (strict); a page left out of the nav is reported, not refused.
 validation:
   omitted_files: info
   absolute_links: warn
@@ -67,6 +67,17 @@ validation:
 
 nav:
   - Home: index.md
+  - How-to guides:
+      - Overview: howto/index.md
+      - Evaluate and save the meta weights: howto/meta_weights.md
+      - Choose L, α, β and the task mode: howto/hyperparameters.md
+      - Lookahead as a special case: howto/lookahead.md
+      - Mixed precision, DDP, FSDP2, DCP: howto/scale.md
+      - Reproduce the paper: howto/reproduce.md
+      - Extend it: howto/extend.md
+      - Examples: examples.md
+      - FAQ: faq.md
+      - Glossary: glossary.md
   - Library:
       - Quickstart: quickstart.md
       - ReptileOptimizer: reptile_optimizer.md
