@@ -44,7 +44,8 @@ from ..recipes.config import ConfigError, RecipeConfig, config_changes, config_f
 logger = logging.getLogger(__name__)
 
 __all__ = ["RunFolder", "RunFolderError", "DamagedFileError", "WeightsFileError", "SkippedUpdatesError",
-           "load_weights", "run_weights", "state_digest", "MAX_SKIPPED_SHARE", "SKIPPED_FIELD"]
+           "load_weights", "run_weights", "stored_run_config", "assumed_config_note", "state_digest",
+           "MAX_SKIPPED_SHARE", "SKIPPED_FIELD"]
 
 LOCK_NAME = ".run.lock"
 # The files a run writes atomically: a killed writer leaves a `.NAME.*.tmp` of one of them.
@@ -547,6 +548,41 @@ def load_weights(model: nn.Module, path: str | os.PathLike) -> nn.Module:
         detail = next((line.strip() for line in first[1:] if line.strip()), first[0] if first else "")
         raise WeightsFileError(f"Could not load weights from {path} ({detail[:160]}){hint}") from error
     return model
+
+
+def stored_run_config(path: str | os.PathLike) -> RecipeConfig | None:
+    """The resolved config a run stored with weights file ``path`` (model.safetensors' metadata,
+    a checkpoint.pt's ``config``), for `eval` and `export-pointcloud` of the file to score it as
+    its folder would be scored (the run's ``data.train`` decides the protocol, its
+    ``data.options`` the test images); None where the file stores none (a plain state_dict) or
+    cannot be read (`load_weights` then says so, naming it)."""
+    path = Path(path)
+    try:
+        if path.suffix == ".safetensors":
+            with safe_open(str(path), "pt") as f:
+                text = json.loads((f.metadata() or {}).get("run", "{}")).get("config")
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            text = state.get("config") if isinstance(state, dict) else None
+    except Exception:  # unreadable: load_weights says so, naming the file
+        return None
+    return config_from_yaml(text, str(path)) if isinstance(text, str) else None
+
+
+def assumed_config_note(path: str | os.PathLike, stored: RecipeConfig | None, config: RecipeConfig,
+                        test: str) -> str:
+    """The line `eval` of a weights file prints: where its config came from (the run's, stored
+    with the weights, or the defaults), the training set that decides ``test``'s protocol, and
+    how many test images the options and ``data.test_limit`` give."""
+    protocol = "intra-dataset" if test == config.data.train else "zero-shot"
+    limit = f", data.test_limit={config.data.test_limit}" if config.data.test_limit is not None else ""
+    options = f", data.options.{test}={dict(config.data.options[test])}" if test in config.data.options else ""
+    if stored is None:
+        return (f"{path} stores no run config: the defaults are assumed where no key=value is given "
+                f"(data.train={config.data.train}: {test} is scored {protocol}{options}{limit}); pass the run's "
+                "model.* and data.* keys if they differ")
+    return (f"{path}: the config of its {stored.recipe} run is reused (data.train={config.data.train}: {test} is "
+            f"scored {protocol}{options}{limit}); key=value changes a key")
 
 
 def run_weights(run: str | os.PathLike) -> Path:
