@@ -19,7 +19,7 @@ from depth_recipes.pipeline import run_recipe
 from depth_recipes.protocols import NonFinitePredictionError, evaluate, protocol_for
 from depth_recipes.recipes import create_recipe
 from depth_recipes.training import RunFolder, build_model, create_test_dataset
-from depth_recipes.training.run_folder import DamagedFileError, RunFolderError
+from depth_recipes.training.run_folder import DamagedFileError, RunFolderError, SkippedUpdatesError
 from depth_recipes.training.stages import DivergedError
 
 from .tiny import TINY
@@ -60,8 +60,9 @@ def test_a_diverged_supervised_run_raises(tmp_path):
 
 def test_skip_goes_on_and_a_diverged_model_is_still_not_scored(tmp_path):
     """on_nonfinite=skip skips the non-finite updates; the weights the finite ones overflowed
-    predict NaN, which evaluation refuses instead of median-scaling it into a score."""
-    with pytest.raises(NonFinitePredictionError):
+    predict NaN, which evaluation refuses instead of median-scaling it into a score (or, where
+    more than MAX_SKIPPED_SHARE of the updates were skipped, they are refused before it)."""
+    with pytest.raises((NonFinitePredictionError, SkippedUpdatesError)):
         run(tmp_path / "run", **{"train.optimizer": "sgd", "train.lr": 1e12, "train.epochs": 2,
                                  "on_nonfinite": "skip"})
     folder = RunFolder(tmp_path / "run")
