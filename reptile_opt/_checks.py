@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
-__all__ = ["check_bool", "check_built_meta_optimizer", "check_choice", "check_count",
+__all__ = ["MetaOptimizerFactory", "check_bool", "check_built_meta_optimizer", "check_choice", "check_count",
            "check_meta_optimizer_factory", "check_rate"]
+
+
+# ``meta_optimizer=``: called with the meta weights' param groups, it builds the meta optimizer.
+MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 
 
 def check_count(name: str, value: object) -> int:

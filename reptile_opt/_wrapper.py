@@ -1,14 +1,19 @@
 """The contract every optimizer wrapper of reptile_opt keeps (docs/reptile_optimizer.md, "The
-wrapper contract"): shared param groups, adopted new groups, one non-finite policy whose outcome
-the caller can read, buffers put back on a skip, and a versioned state dict checked in full
-before anything changes."""
+wrapper contract"): shared param groups and state, adopted new groups, one non-finite policy whose
+outcome the caller can read, buffers put back on a skip, and a versioned state dict (laid out in
+``_state_codec``) that reading never changes and loading checks in full before anything changes.
+
+``MetaWrapper`` adds what the two meta-learning wrappers share: the meta optimizer, the counters
+of inner steps and meta steps, and ``reset_inner_state``.
+"""
 
 from __future__ import annotations
 
 import enum
-import numbers
+import math
+import sys
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -17,29 +22,28 @@ from torch.optim import Optimizer
 
 from ._checks import check_bool, check_choice, check_count
 from ._compile import eager, install_compile_support
-from ._tensors import copy_, poisoned_state
+from ._state_codec import (
+    STATE_VERSION,
+    Placeholders,
+    WrapperState,
+    check_header,
+    check_old_layout,
+    check_saved_count,
+    check_saved_optimizer,
+    entries,
+    placeholders,
+    with_placeholders,
+    without_placeholders,
+)
+from ._tensors import copy_, local_tensors, poisoned_state
+from .distributed import any_rank
 from .errors import NonFiniteError
 from .functional import all_finite
+from .lerp_sgd import LerpSGD
 
-__all__ = ["STATE_VERSION", "StepOutcome", "WrappedOptimizer", "WrapperState", "check_header", "check_inner",
-           "check_saved_count", "check_saved_optimizer", "wrapped_chain"]
+__all__ = ["MetaWrapper", "StepOutcome", "WrappedOptimizer", "check_inner", "wrapped_chain"]
 
-# The version of every wrapper's state_dict format; load_state_dict reads this one only.
-STATE_VERSION = 1
 NONFINITE_POLICIES = ("raise", "skip")
-HEADER = "reptile_opt"  # the first param group's entry holding the wrapper's own state
-PREFIX = "reptile_opt."  # a parameter's entries that are the wrapper's, not the inner optimizer's
-META_PREFIX = PREFIX + "meta."  # ... of the meta optimizer
-META_GROUP = PREFIX + "meta_group"  # a group's meta optimizer options
-
-
-@dataclass
-class WrapperState:
-    """A wrapper's own state, beside its inner optimizer's."""
-
-    header: dict[str, Any]  # counters, hyperparameters, types: the first group's "reptile_opt"
-    per_param: list[dict[str, Any]]  # tensors kept per parameter, in the inner optimizer's order
-    meta: dict[str, Any] | None = None  # the meta optimizer's state_dict, if the wrapper has one
 
 
 class StepOutcome(str, enum.Enum):
@@ -66,77 +70,11 @@ def wrapped_chain(optimizer: Optimizer) -> Iterator[Optimizer]:
         optimizer = optimizer.inner
 
 
-def check_saved_count(state_dict: dict[str, Any], key: str, owner: str, minimum: int = 0) -> int:
-    """``state_dict[key]``, an int ≥ ``minimum`` (bools refused), or a ValueError naming it."""
-    value = state_dict[key]
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"Invalid {owner} state_dict: {key} {value!r} is not an int ≥ {minimum}")
-    return int(value)
-
-
-def check_header(state_dict: object, owner: str, keys: Sequence[str]) -> None:
-    """A state_dict (or a wrapper's header) of ``owner``'s kind and this version, holding ``keys``;
-    else one line naming the field."""
-    if not isinstance(state_dict, dict):
-        raise ValueError(f"Invalid {owner} state_dict: not a reptile_opt state_dict (no 'kind')")
-    kind = state_dict.get("kind")
-    if kind != owner:
-        what = f"a {kind}'s" if isinstance(kind, str) else "not a reptile_opt state_dict (no 'kind')"
-        raise ValueError(f"Invalid {owner} state_dict: kind: it is {what}")
-    version = state_dict.get("version")
-    if version != STATE_VERSION:
-        raise ValueError(f"Invalid {owner} state_dict: version {version!r}; this reptile_opt reads "
-                         f"version {STATE_VERSION}")
-    missing = [k for k in keys if k not in state_dict]
-    if missing:
-        raise ValueError(f"Invalid {owner} state_dict: missing keys {missing}")
-
-
-def materialize_state(optimizer: Optimizer) -> bool:
-    """Give an optimizer without state the structure of its state, as ``torch.distributed.checkpoint``
-    does (``_init_optim_state``): one step with zero gradients at lr 0, without hooks. True when it
-    now holds such placeholder state, which the wrapper drops before its next real step.
-
-    So a state_dict has the same keys before the first step as after it, and a fresh optimizer's
-    state_dict is a complete template for DCP to load a checkpoint into (DCP skips, silently, what
-    its template lacks). An optimizer whose step needs a closure (LBFGS) is left as it is.
-    """
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-    if any(optimizer.state.values()) or not params or type(optimizer).__name__ == "ZeroRedundancyOptimizer":
-        return False
-    grads = [p.grad for p in params]
-    lrs = [g.get("lr") for g in optimizer.param_groups]
-    with torch.no_grad():
-        for p in params:
-            p.grad = torch.zeros_like(p) if p.requires_grad else None
-        for group in optimizer.param_groups:
-            if "lr" in group:
-                group["lr"] = torch.tensor(0.0) if isinstance(group["lr"], Tensor) else 0.0
-        try:
-            step = type(optimizer).step
-            getattr(step, "__wrapped__", step)(optimizer)  # torch's step wrapper runs the hooks: not for this
-        except (TypeError, RuntimeError):  # a step that needs a closure: no structure to give
-            return False
-        finally:
-            for group, lr in zip(optimizer.param_groups, lrs, strict=True):
-                if lr is not None:
-                    group["lr"] = lr
-            for p, g in zip(params, grads, strict=True):
-                p.grad = g
-    return any(optimizer.state.values())
-
-
-def check_saved_optimizer(saved: Any, optimizer: Optimizer, key: str, owner: str) -> None:
-    """``saved`` is an optimizer state_dict with ``optimizer``'s param group sizes."""
-    groups = saved.get("param_groups") if isinstance(saved, dict) else None
-    if not isinstance(groups, list) or "state" not in saved or \
-            not all(isinstance(g, dict) and isinstance(g.get("params"), list) for g in groups):
-        raise ValueError(f"Invalid {owner} state_dict: {key} is not an optimizer state_dict")
-    saved_sizes = [len(g["params"]) for g in groups]
-    sizes = [len(g["params"]) for g in optimizer.param_groups]
-    if saved_sizes != sizes:
-        raise ValueError(f"Invalid {owner} state_dict: {key} param group sizes {saved_sizes} do not match "
-                         f"this optimizer's {sizes}")
+def _is_zero(optimizer: Optimizer) -> bool:
+    """ZeroRedundancyOptimizer keeps each rank's state apart and consolidates it itself: its state
+    is left as it is (no entries added, no placeholders)."""
+    module = sys.modules.get("torch.distributed.optim.zero_redundancy_optimizer")
+    return module is not None and isinstance(optimizer, module.ZeroRedundancyOptimizer)
 
 
 class WrappedOptimizer(Optimizer):
@@ -153,25 +91,34 @@ class WrappedOptimizer(Optimizer):
       skips in a row raises. Either way the weights, the inner state and, given ``module=``,
       the module's buffers are put back as they were before the bad update began.
     * **Outcome**: ``last_outcome`` says what the last ``step()`` did (a ``StepOutcome``).
-    * **State**: ``state_dict()`` is laid out as torch.optim's and carries ``"kind"`` and
-      ``"version"`` (see the layout below); ``load_state_dict`` refuses another kind, another
-      version, other hyperparameters that fix the trajectory (``inner_steps``,
-      ``accumulation_steps``) and another parameter layout, in one line naming the field,
-      before anything changes.
+    * **State**: ``state_dict()`` only reads; it is laid out as torch.optim's (``_state_codec``)
+      and carries ``"kind"`` and ``"version"``; ``load_state_dict`` refuses another kind,
+      another version, other construction settings that fix the trajectory and another
+      parameter layout, in one line naming the field, before anything changes.
+    * The inner optimizer holds a state entry (maybe empty) for every parameter, so tools that
+      step an optimizer that shows no state (torch.distributed.checkpoint's
+      ``_init_optim_state``) never step a wrapper.
 
-    Subclasses implement ``step``, ``_state()`` (a ``WrapperState``), ``_check_state(own)`` and
-    ``_load_state(own)``, call ``_before_inner_step()`` / ``_after_inner_step()`` around the
-    inner optimizer's step and ``_stepped()`` / ``_skip_or_raise(...)`` after their update, and,
+    Subclasses set ``KEY`` (their state_dict prefix), implement ``step``, ``_state()`` (a
+    ``WrapperState``), ``_check_state(own)`` and ``_load_state(own)``, call ``_begin_update()``
+    when an update (window, meta-iteration) begins, ``_inner_step(closure)`` for the inner
+    optimizer's step and ``_stepped()`` / ``_skip_or_raise(...)`` after their update, and,
     where they keep something per param group, implement ``_adopt_group(index, group)``.
     """
 
+    KEY: ClassVar[str]  # the prefix of the wrapper's own entries in its state_dict
     STATE_KEYS: ClassVar[tuple[str, ...]] = ()  # the subclass's own keys in the state_dict's header
     UPDATE: ClassVar[str] = "step"  # what the wrapper's update is called in messages
+    NESTING_HINT: ClassVar[str] = ""  # what to do instead of wrapping a wrapper of the same class
+    is_second_order: ClassVar[bool] = False  # timm's train loop asks (create_graph in backward)
     inner: Optimizer
 
     def __init__(self, inner: Optimizer, *, on_nonfinite: str = "raise", check_finite: bool = True,
                  max_consecutive_skips: int = 10, module: nn.Module | None = None) -> None:
         check_inner(inner)
+        if any(isinstance(o, type(self)) for o in wrapped_chain(inner)):
+            raise TypeError(f"Invalid inner optimizer: a {type(self).__name__} cannot be nested in another"
+                            f"{'; ' + self.NESTING_HINT if self.NESTING_HINT else ''}")
         check_choice("on_nonfinite", on_nonfinite, NONFINITE_POLICIES)
         check_bool("check_finite", check_finite)
         max_consecutive_skips = check_count("max_consecutive_skips", max_consecutive_skips)
@@ -193,14 +140,16 @@ class WrappedOptimizer(Optimizer):
         self.skipped_steps = 0
         self.last_outcome: StepOutcome | None = None
         self._consecutive_skips = 0
-        self._saved_buffers: list[Tensor] | None = None
+        self._saved_buffers: list[Tensor] | None = None  # the buffers as the current update began
+        self._losses_finite: Tensor | bool = True  # AND over the current update's losses (on device)
         self._adopted_groups = len(inner.param_groups)
-        self._stale_state: list[int] = []  # parameters whose inner state the next inner step drops
+        self._counter_keys: list[list[str]] = [[] for _ in inner.param_groups]  # group keys the inner step adds
+        self._stateless = False  # the inner step makes no state (no placeholders to look for)
         super().__init__(inner.param_groups, inner.defaults)
         self.param_groups = inner.param_groups
         self.state = inner.state
+        self._fill_state()
         self._save_buffers()
-        self._inner_fresh = False  # the inner state holds placeholders (materialize_state), dropped at the next step
 
     # --- param groups ----------------------------------------------------------------------
 
@@ -216,52 +165,67 @@ class WrappedOptimizer(Optimizer):
         groups = self.inner.param_groups
         if self.param_groups is not groups:  # the inner optimizer was reloaded on its own
             self.param_groups, self.state = groups, self.inner.state
+        if len(groups) == self._adopted_groups:
+            return
         if len(groups) < self._adopted_groups:
             raise RuntimeError(f"{type(self).__name__}: the inner optimizer has {len(groups)} param groups, "
                                f"but {self._adopted_groups} were adopted; param groups cannot be removed")
         while self._adopted_groups < len(groups):
             self._adopt_group(self._adopted_groups, groups[self._adopted_groups])
+            self._counter_keys.append([])
             self._adopted_groups += 1
+        self._stateless = False
+        self._fill_state()
 
     def _adopt_group(self, index: int, group: dict[str, Any]) -> None:
         """Keep what the wrapper keeps per group for a new one (nothing, by default)."""
 
     def _params(self) -> list[Tensor]:
-        return [p for group in self.inner.param_groups for p in group["params"]]
+        groups = self.inner.param_groups
+        return list(groups[0]["params"]) if len(groups) == 1 else [p for g in groups for p in g["params"]]
 
-    # The inner optimizer's state keeps its keys between steps (see materialize_state): placeholder
-    # state and poisoned entries (after a skip) are dropped right before the next inner step.
-
-    @eager
-    def _before_inner_step(self) -> None:
-        if self._inner_fresh:
-            self.inner.state.clear()
-            self._inner_fresh = False
-            self._stale_state = []
-        elif self._stale_state:
-            params = self._params()
-            for index in self._stale_state:
-                self.inner.state.pop(params[index], None)
-            self._stale_state = []
+    # --- the inner optimizer -----------------------------------------------------------------
 
     @eager
-    def _after_inner_step(self) -> None:
-        # A stateless inner optimizer (SGD without momentum) gets an empty entry per parameter:
-        # DCP's get_optimizer_state_dict steps an optimizer that shows no state, which would
-        # count an inner step of this one.
-        if not self.inner.state and type(self.inner).__name__ != "ZeroRedundancyOptimizer":
+    def _fill_state(self) -> None:
+        """An entry for every parameter in the inner state, empty until its optimizer fills it."""
+        if not _is_zero(self.inner):
+            state = self.inner.state
             for p in self._params():
-                self.inner.state[p] = {}
+                if p not in state:
+                    state[p] = {}
 
-    def _materialize(self) -> None:
-        """Placeholder state where a sub-optimizer has none yet, so state_dict's keys never change."""
-        if materialize_state(self.inner):
-            self._inner_fresh = True
+    def _inner_step(self, closure: Any = None) -> float | None:
+        """The inner optimizer's step, noting the keys it adds to its param groups (LAMB's and
+        Adan's ``step``): a fresh inner optimizer has none of them."""
+        groups = self.inner.param_groups
+        sizes = [len(g) for g in groups]
+        loss: float | None = self.inner.step(closure)
+        for i, (group, size) in enumerate(zip(groups, sizes, strict=True)):
+            if len(group) != size:
+                self._note_counter_keys(i, list(group)[size:])
+        return loss
 
+    @eager
+    def _note_counter_keys(self, index: int, keys: list[str]) -> None:
+        self._counter_keys[index] += [k for k in keys if k not in self._counter_keys[index]]
+
+    @eager
+    def _reset_inner(self) -> None:
+        """A fresh inner optimizer: its per-parameter state and the counters its step keeps in
+        the param groups dropped (the hyperparameters, lr included, stay)."""
+        self.inner.state.clear()
+        for group, keys in zip(self.inner.param_groups, self._counter_keys, strict=True):
+            for key in keys:
+                group.pop(key, None)
+        self._fill_state()
+
+    @eager
     def _drop_poisoned_inner_state(self) -> None:
-        """Inner state holding NaN/inf: zeroed now, dropped before the next inner step (so those
-        parameters start the inner optimizer afresh, and a state_dict taken in between keeps its keys)."""
-        self._stale_state = sorted(set(self._stale_state) | set(poisoned_state(self.inner, self._params())))
+        """Inner state holding NaN/inf is dropped: those parameters start the inner optimizer afresh."""
+        params = self._params()
+        for index in poisoned_state(self.inner, params):
+            self.inner.state[params[index]] = {}
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         self.inner.zero_grad(set_to_none=set_to_none)
@@ -271,9 +235,17 @@ class WrappedOptimizer(Optimizer):
     def _buffers(self) -> list[Tensor]:
         return [] if self.module is None else list(self.module.buffers())
 
+    @eager
+    def _begin_update(self) -> None:
+        """An update (window, meta-iteration) begins: its losses are checked afresh."""
+        self._losses_finite = True
+
     def _save_buffers(self) -> None:
-        """The module's buffers as the next update begins: what a skip puts back."""
+        """The module's buffers as the next update begins (after the last one ended: the first
+        forward pass of the next writes them before its ``step()``): what a skip puts back."""
         buffers = self._buffers()
+        if not buffers:
+            return
         saved = self._saved_buffers
         if saved is not None and len(saved) == len(buffers) and all(
                 s.shape == b.shape and s.dtype == b.dtype and s.device == b.device
@@ -283,9 +255,32 @@ class WrappedOptimizer(Optimizer):
         else:  # the first time, or after model.to(): new copies
             self._saved_buffers = [b.detach().clone() for b in buffers]
 
-    @eager
-    def _buffers_finite(self) -> bool:
-        return all_finite([b for b in self._buffers() if b.is_floating_point()])
+    def _note_loss(self, loss: object) -> None:
+        """AND a loss's finiteness into the update's flag; a tensor's stays on its device (no sync)."""
+        if not self.check_finite:
+            return
+        if isinstance(loss, Tensor):
+            finite = loss.detach().isfinite().all()
+            self._losses_finite = finite if self._losses_finite is True else self._losses_finite & finite
+        elif isinstance(loss, (int, float)) and not math.isfinite(loss):
+            self._losses_finite = False
+
+    def _losses_bad(self) -> bool:
+        flag = self._losses_finite
+        return not (flag if isinstance(flag, bool) else bool(flag))
+
+    def _non_finite(self, tensors: Sequence[Tensor], what: str) -> str | None:
+        """What is not finite at the update (a loss, ``tensors`` as ``what``, a buffer), or None;
+        every rank of a sharded model answers alike (one sync)."""
+        local = local_tensors(list(tensors))
+        losses_bad, tensors_bad = any_rank([self._losses_bad(), not all_finite(local)], list(tensors))
+        if losses_bad:
+            return "a non-finite loss"
+        if tensors_bad:
+            return what
+        if self.module is not None and not all_finite([b for b in self._buffers() if b.is_floating_point()]):
+            return "non-finite buffers"
+        return None
 
     @eager
     def _skip_or_raise(self, what: str, count: int, restored: str) -> None:
@@ -318,50 +313,61 @@ class WrappedOptimizer(Optimizer):
         self._save_buffers()
 
     # --- state_dict ----------------------------------------------------------------------
-    #
-    # Laid out as torch.optim's ({"state": {param: {...}}, "param_groups": [...]}), so tools that
-    # re-key or reshard optimizer state by parameter (torch.distributed.checkpoint's
-    # get/set_optimizer_state_dict, FSDP) carry the wrapper's state with the inner optimizer's:
-    # per-parameter tensors (meta weights, θ⁰, accumulated gradients, the meta optimizer's state)
-    # sit in each parameter's entry under "reptile_opt." keys, the meta optimizer's group options
-    # in each group under "reptile_opt.meta_group", and everything else (kind, version, counters)
-    # in the first group under "reptile_opt".
+
+    @property
+    def _in_update(self) -> bool:
+        """Whether an update (window, meta-iteration) has begun and not ended."""
+        raise NotImplementedError
+
+    def _inner_placeholders(self) -> Placeholders:
+        if isinstance(self.inner, WrappedOptimizer) or _is_zero(self.inner) or self._stateless:
+            return Placeholders()  # a wrapped inner optimizer's state_dict has its own
+        found = placeholders(self.inner)
+        if not found.state and not any(found.group_keys) and all(not s for s in self.inner.state.values()):
+            self._stateless = True  # e.g. SGD without momentum: no scratch step next time
+        return found
 
     @eager
     def state_dict(self) -> dict[str, Any]:
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
         self._adopt_new_groups()
-        self._materialize()
         own = self._state()
-        inner = self.inner.state_dict()
+        found = self._inner_placeholders()
+        inner = with_placeholders(self.inner.state_dict(), found)
+        prefix = self.KEY + "."
         keys = [k for g in inner["param_groups"] for k in g["params"]]
         state = {k: dict(v) for k, v in inner["state"].items()}
         groups = [dict(g) for g in inner["param_groups"]]
         for key, extra in zip(keys, own.per_param, strict=False):
-            if extra:
-                state.setdefault(key, {}).update({PREFIX + name: value for name, value in extra.items()})
+            state.setdefault(key, {}).update({prefix + name: value for name, value in extra.items()})
+        buffers = (self._saved_buffers or []) if self.module is not None else []
+        for index, buffer in enumerate(buffers):  # on the first parameter: no tensors in the param groups
+            state.setdefault(keys[0], {})[f"{prefix}buffer.{index}"] = buffer
         if own.meta is not None:
             meta_keys = [k for g in own.meta["param_groups"] for k in g["params"]]
             for key, meta_key in zip(keys, meta_keys, strict=True):
                 for name, value in own.meta["state"].get(meta_key, {}).items():
-                    state.setdefault(key, {})[f"{PREFIX}meta.{name}"] = value
+                    state.setdefault(key, {})[f"{prefix}meta.{name}"] = value
             for group, meta_group in zip(groups, own.meta["param_groups"], strict=True):
-                group[META_GROUP] = {k: v for k, v in meta_group.items() if k != "params"}
-        saved_buffers = self._saved_buffers if self.module is not None else None
-        groups[0][HEADER] = {
+                group[prefix + "meta_group"] = {k: v for k, v in meta_group.items() if k != "params"}
+        header = {
             "kind": type(self).__name__,
             "version": STATE_VERSION,
             "inner_type": type(self.inner).__qualname__,
             "param_shapes": [[list(p.shape) for p in g["params"]] for g in self.inner.param_groups],
             "skipped_steps": self.skipped_steps,
             "consecutive_skips": self._consecutive_skips,
-            "buffers": None if saved_buffers is None else [b.clone() for b in saved_buffers],
-            "inner_fresh": self._inner_fresh,
-            "stale_state": list(self._stale_state),
+            "losses_finite": not self._losses_bad(),
+            "buffers": len(buffers) if self.module is not None else None,
+            "counter_keys": [list(k) for k in self._counter_keys],
+            "placeholders": found.header(),
             **own.header,
         }
-        state_dict: dict[str, Any] = {"state": state, "param_groups": groups}
+        for group in groups:  # every group: a repeated or reordered group keeps its header
+            group[self.KEY] = dict(header)
+        extras = {k: v for k, v in inner.items() if k not in ("state", "param_groups")}
+        state_dict: dict[str, Any] = {**extras, "state": state, "param_groups": groups}
         for post_hook in self._optimizer_state_dict_post_hooks.values():
             result = post_hook(self, state_dict)
             if result is not None:
@@ -382,63 +388,79 @@ class WrappedOptimizer(Optimizer):
         inner, own = self._split(state_dict)
         self._check_common(own, inner)
         self._check_state(own)  # everything is checked before anything changes
+        if not isinstance(self.inner, WrappedOptimizer):
+            inner = without_placeholders(inner, own.header["placeholders"], owner, "inner")
         self.inner.load_state_dict(inner)
-        self.skipped_steps = int(own.header["skipped_steps"])
-        self._consecutive_skips = int(own.header["consecutive_skips"])
-        self._inner_fresh = own.header["inner_fresh"]
-        self._stale_state = list(own.header["stale_state"])
-        if own.header["buffers"] is not None and self.module is not None:
-            self._saved_buffers = [b.clone() for b in own.header["buffers"]]
-        else:  # saved without a module: the buffers as they are now are the best start there is
-            self._saved_buffers = None
-            self._save_buffers()
-        self._load_state(own)
-        self.last_outcome = None
         # torch.optim's load_state_dict gives the inner optimizer new group dicts and a new state
         # dict; share those, so schedulers and tools acting on this optimizer still reach them.
         self.param_groups = self.inner.param_groups
         self.state = self.inner.state
+        self._fill_state()
+        header = own.header
+        self.skipped_steps = int(header["skipped_steps"])
+        self._consecutive_skips = int(header["consecutive_skips"])
+        self._losses_finite = bool(header["losses_finite"])
+        self._counter_keys = [list(k) for k in header["counter_keys"]]
+        self._stateless = False
+        self._saved_buffers = None
+        if own.buffers is not None and self.module is not None:
+            self._saved_buffers = [b.detach().clone() for b in own.buffers]
+        else:  # saved without a module: the buffers as they are now are the best start there is
+            self._save_buffers()
+        self._load_state(own)
+        self.last_outcome = None
         for post_hook in self._optimizer_load_state_dict_post_hooks.values():
             post_hook(self)
 
     def _split(self, state_dict: dict[str, Any]) -> tuple[dict[str, Any], WrapperState]:
         """A state_dict() (its parameters keyed by index, or by name as DCP keys them) taken
         apart into the inner optimizer's state_dict and the wrapper's own state."""
-        owner = type(self).__name__
+        owner, key_name, prefix = type(self).__name__, self.KEY, self.KEY + "."
         state, groups = state_dict.get("state"), state_dict.get("param_groups")
         if not isinstance(state, dict) or not isinstance(groups, list) or not groups or not all(
                 isinstance(g, dict) and isinstance(g.get("params"), list) for g in groups):
             raise ValueError(f"Invalid {owner} state_dict: not an optimizer state_dict (no 'state' and "
                              "'param_groups')")
-        header = groups[0].get(HEADER)
+        check_old_layout(groups, owner)
+        header = groups[0].get(key_name)
+        if header is None:  # another wrapper's (its header names its kind), or a plain optimizer's
+            header = next((v for v in groups[0].values() if isinstance(v, dict) and "kind" in v), None)
         check_header(header, owner, ("inner_type", "param_shapes", "skipped_steps", "consecutive_skips",
-                                     "buffers", "inner_fresh", "stale_state", *self.STATE_KEYS))
-        keys = [k for g in groups for k in g["params"]]
-        inner_state = {}
+                                     "losses_finite", "buffers", "counter_keys", "placeholders", *self.STATE_KEYS))
+        for index, group in enumerate(groups):
+            if group.get(key_name) != header:
+                raise ValueError(f"Invalid {owner} state_dict: param group {index}'s {key_name!r} entry differs "
+                                 "from the first group's")
         for key, entry in state.items():
             if not isinstance(entry, dict):
                 raise ValueError(f"Invalid {owner} state_dict: state[{key!r}] is not a dict")
-            kept = {name: value for name, value in entry.items() if not str(name).startswith(PREFIX)}
-            if kept:
-                inner_state[key] = kept
-        inner = {"state": inner_state,
-                 "param_groups": [{k: v for k, v in g.items() if not str(k).startswith(HEADER)} for g in groups]}
-        per_param = [{name[len(PREFIX):]: value for name, value in state.get(key, {}).items()
-                      if str(name).startswith(PREFIX) and not str(name).startswith(META_PREFIX)} for key in keys]
+        keys = [k for g in groups for k in g["params"]]
+
+        def own_key(name: object) -> bool:
+            return isinstance(name, str) and name.startswith(prefix)
+
+        inner_state = {k: {n: v for n, v in entry.items() if not own_key(n)} for k, entry in state.items()}
+        inner_groups = [{k: v for k, v in g.items() if k != key_name and not own_key(k)} for g in groups]
+        extras = {k: v for k, v in state_dict.items() if k not in ("state", "param_groups")}
+        inner = {**extras, "state": inner_state, "param_groups": inner_groups}
+        per_param = [{n: v for n, v in entries(state, k, prefix) if not n.startswith(("meta.", "buffer."))}
+                     for k in keys]
+        buffers = None
+        if isinstance(header["buffers"], int) and keys:
+            first = state.get(keys[0], {})
+            buffers = [first.get(f"{prefix}buffer.{i}") for i in range(header["buffers"])]
         meta = None
-        if all(META_GROUP in g for g in groups):
+        if all(prefix + "meta_group" in g for g in groups):
             meta_groups, start = [], 0
             for g in groups:
-                meta_groups.append({**g[META_GROUP], "params": list(range(start, start + len(g["params"])))})
+                meta_groups.append({**g[prefix + "meta_group"], "params": list(range(start, start + len(g["params"])))})
                 start += len(g["params"])
             meta_state = {}
-            for index, key in enumerate(keys):
-                entry = {name[len(META_PREFIX):]: value for name, value in state.get(key, {}).items()
-                         if str(name).startswith(META_PREFIX)}
-                if entry:
-                    meta_state[index] = entry
+            for index, k in enumerate(keys):
+                entry = {n[len("meta."):]: v for n, v in entries(state, k, prefix) if n.startswith("meta.")}
+                meta_state[index] = entry
             meta = {"state": meta_state, "param_groups": meta_groups}
-        return inner, WrapperState(dict(header), per_param, meta)
+        return inner, WrapperState(dict(header), per_param, meta, buffers)
 
     def _check_common(self, own: WrapperState, inner: dict[str, Any]) -> None:
         owner = type(self).__name__
@@ -453,15 +475,16 @@ class WrappedOptimizer(Optimizer):
         check_saved_optimizer(inner, self.inner, "param_groups", owner)
         for key in ("skipped_steps", "consecutive_skips"):
             check_saved_count(header, key, owner)
-        self._check_flag(header, "inner_fresh")
-        stale, count = header["stale_state"], sum(len(g["params"]) for g in self.inner.param_groups)
-        if not isinstance(stale, list) or not all(isinstance(i, int) and 0 <= i < count for i in stale):
-            raise ValueError(f"Invalid {owner} state_dict: stale_state {stale!r} is not a list of parameter indices")
-        buffers = header["buffers"]
-        if buffers is not None and self.module is not None:
+        self._check_flag(header, "losses_finite")
+        counters = header["counter_keys"]
+        if not isinstance(counters, list) or len(counters) != len(self.inner.param_groups) or not all(
+                isinstance(keys, list) and all(isinstance(k, str) for k in keys) for keys in counters):
+            raise ValueError(f"Invalid {owner} state_dict: counter_keys {counters!r} is not a list of key lists, "
+                             "one per param group")
+        if own.buffers is not None and self.module is not None:
             live = self._buffers()
-            if not isinstance(buffers, list) or len(buffers) != len(live) or not all(
-                    isinstance(s, Tensor) and s.shape == b.shape for s, b in zip(buffers, live, strict=True)):
+            if len(own.buffers) != len(live) or not all(
+                    isinstance(s, Tensor) and s.shape == b.shape for s, b in zip(own.buffers, live, strict=True)):
                 raise ValueError(f"Invalid {owner} state_dict: buffers do not match the module's buffers")
 
     def _check_flag(self, header: dict[str, Any], key: str, *, optional: bool = False) -> None:
@@ -470,24 +493,16 @@ class WrappedOptimizer(Optimizer):
         if not isinstance(value, bool) and not (optional and value is None):
             raise ValueError(f"Invalid {type(self).__name__} state_dict: {key} {value!r} is not a bool")
 
-    def _check_equal(self, header: dict[str, Any], key: str, live: int) -> None:
-        """A saved hyperparameter that fixes the trajectory must be the live one."""
-        saved = check_saved_count(header, key, type(self).__name__, minimum=1)
+    def _check_equal(self, header: dict[str, Any], key: str, live: object) -> None:
+        """A saved construction setting that fixes the trajectory must be the live one."""
+        saved = header[key]
+        if isinstance(live, bool):
+            self._check_flag(header, key)
+        else:
+            saved = check_saved_count(header, key, type(self).__name__, minimum=1)
         if saved != live:
             raise ValueError(f"Invalid {type(self).__name__} state_dict: {key} {saved}, but this optimizer's "
                              f"is {live}")
-
-    def _check_meta(self, own: WrapperState, meta_optimizer: Optimizer) -> dict[str, Any]:
-        """The saved meta optimizer state, of the live meta optimizer's type."""
-        owner = type(self).__name__
-        saved_type = own.header["meta_optimizer_type"]
-        if saved_type != type(meta_optimizer).__qualname__:
-            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {saved_type} state, but the meta "
-                             f"optimizer here is {type(meta_optimizer).__qualname__}")
-        if own.meta is None:
-            raise ValueError(f"Invalid {owner} state_dict: its param groups hold no {META_GROUP}")
-        check_saved_optimizer(own.meta, meta_optimizer, "meta_optimizer", owner)
-        return own.meta
 
     def _state(self) -> WrapperState:
         raise NotImplementedError
@@ -498,14 +513,101 @@ class WrappedOptimizer(Optimizer):
     def _load_state(self, own: WrapperState) -> None:
         raise NotImplementedError
 
+    # --- copies ----------------------------------------------------------------------------
+
     def __getstate__(self) -> dict[str, Any]:
         # All of it, not only Optimizer's three keys: the inner optimizer, meta weights and
-        # counters are this optimizer's state. Pickling keeps param_groups shared with inner's.
-        return dict(self.__dict__)
+        # counters are this optimizer's state. Not what belongs to the original, as with
+        # torch.optim: hooks, and the ``step`` an LR scheduler patched onto the instance (a
+        # closure over the original's step).
+        state = dict(self.__dict__)
+        state.pop("step", None)
+        for name in list(state):
+            if name.endswith("_hooks") and isinstance(state[name], OrderedDict):
+                state[name] = OrderedDict()
+        return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         install_compile_support(type(self))  # unpickled in a process that built none yet
         super().__setstate__(state)  # restores hook dicts and re-patches step, as torch.optim does
+
+
+class MetaWrapper(WrappedOptimizer):
+    """What ``ReptileOptimizer`` and ``FirstOrderMAML`` share: a meta optimizer, L inner steps
+    per meta-iteration, the counters, and ``reset_inner_state`` (a fresh inner optimizer, group
+    counters included, after every meta-iteration, taken or skipped)."""
+
+    STATE_KEYS: ClassVar[tuple[str, ...]] = ("meta_optimizer_type", "inner_steps", "inner_step_count",
+                                             "meta_step_count", "steps_in_iteration", "meta_placeholders")
+    UPDATE = "meta step"
+    meta_optimizer: Optimizer
+
+    def __init__(self, inner: Optimizer, inner_steps: int, *, reset_inner_state: bool, on_nonfinite: str,
+                 check_finite: bool, max_consecutive_skips: int, module: nn.Module | None) -> None:
+        inner_steps = check_count("inner_steps", inner_steps)
+        check_bool("reset_inner_state", reset_inner_state)
+        super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
+                         max_consecutive_skips=max_consecutive_skips, module=module)
+        self.inner_steps = inner_steps
+        self.reset_inner_state = reset_inner_state
+        self.inner_step_count = 0
+        self.meta_step_count = 0
+        self._steps_in_iteration = 0  # inner steps taken in the current meta-iteration
+
+    @property
+    def _in_update(self) -> bool:
+        return self._steps_in_iteration > 0
+
+    @eager
+    def _end_iteration(self, taken: bool) -> None:
+        """After the meta step (``taken``) or a skipped one: counters, and the inner reset."""
+        self._steps_in_iteration = 0
+        if taken:
+            self.meta_step_count += 1
+        if self.reset_inner_state:
+            self._reset_inner()
+        elif not taken:
+            self._drop_poisoned_inner_state()
+
+    def _meta_state_dict(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The meta optimizer's state_dict, with placeholders where it has no state yet."""
+        found = Placeholders() if isinstance(self.meta_optimizer, LerpSGD) else placeholders(self.meta_optimizer)
+        return with_placeholders(self.meta_optimizer.state_dict(), found), found.header()
+
+    def _counters_header(self) -> dict[str, Any]:
+        return {"meta_optimizer_type": type(self.meta_optimizer).__qualname__, "inner_steps": self.inner_steps,
+                "inner_step_count": self.inner_step_count, "meta_step_count": self.meta_step_count,
+                "steps_in_iteration": self._steps_in_iteration}
+
+    def _check_counters(self, own: WrapperState, *, last: int) -> None:
+        """The counters, and the meta optimizer's saved state of the live meta optimizer's type.
+        ``last``: the largest steps_in_iteration the wrapper can be saved at."""
+        owner, header = type(self).__name__, own.header
+        self._check_equal(header, "inner_steps", self.inner_steps)
+        counts = {key: check_saved_count(header, key, owner)
+                  for key in ("inner_step_count", "meta_step_count", "steps_in_iteration")}
+        if counts["steps_in_iteration"] > last:
+            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
+                             f"must be at most {last} (inner_steps {self.inner_steps})")
+        if counts["steps_in_iteration"] > counts["inner_step_count"]:
+            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
+                             f"exceeds inner_step_count {counts['inner_step_count']}")
+        saved_type = header["meta_optimizer_type"]
+        if saved_type != type(self.meta_optimizer).__qualname__:
+            raise ValueError(f"Invalid {owner} state_dict: meta_optimizer_type {saved_type} state, but the meta "
+                             f"optimizer here is {type(self.meta_optimizer).__qualname__}")
+        if own.meta is None:
+            raise ValueError(f"Invalid {owner} state_dict: its param groups hold no {self.KEY}.meta_group")
+        check_saved_optimizer(own.meta, self.meta_optimizer, "meta_optimizer", owner)
+
+    def _load_counters(self, own: WrapperState) -> None:
+        assert own.meta is not None  # _check_counters refused a state without it
+        self.meta_optimizer.load_state_dict(without_placeholders(
+            own.meta, own.header["meta_placeholders"], type(self).__name__, "meta"))
+        header = own.header
+        self.inner_step_count = int(header["inner_step_count"])
+        self.meta_step_count = int(header["meta_step_count"])
+        self._steps_in_iteration = int(header["steps_in_iteration"])
 
 
 def _shapes(groups: Sequence[Any]) -> str:

@@ -17,10 +17,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.optim import Optimizer
 
 from ._checks import check_count
+from ._state_codec import WrapperState, check_saved_count
 from ._tensors import local_tensors
-from ._wrapper import StepOutcome, WrappedOptimizer, WrapperState, check_inner, check_saved_count, wrapped_chain
-from .distributed import any_rank
-from .functional import all_finite
+from ._wrapper import StepOutcome, WrappedOptimizer
 
 __all__ = ["GradientAccumulation"]
 
@@ -62,24 +61,23 @@ class GradientAccumulation(WrappedOptimizer):
     optimizer stepped, ``SKIPPED`` when the window was dropped.
     """
 
-    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "losses_finite", "no_grad")
+    KEY = "accumulation"
+    STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "no_grad")
     UPDATE = "accumulation window"
+    NESTING_HINT = "wrap the plain inner optimizer once, with accumulation_steps the product"
 
     def __init__(self, inner: Optimizer, accumulation_steps: int, *, on_nonfinite: str = "raise",
                  check_finite: bool = True, max_consecutive_skips: int = 10, module: nn.Module | None = None) -> None:
-        check_inner(inner)
-        if any(isinstance(o, GradientAccumulation) for o in wrapped_chain(inner)):
-            raise TypeError(
-                "Invalid inner optimizer: a GradientAccumulation cannot be nested in another; "
-                "wrap the plain inner optimizer once, with accumulation_steps the product"
-            )
         accumulation_steps = check_count("accumulation_steps", accumulation_steps)
         super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
                          max_consecutive_skips=max_consecutive_skips, module=module)
         self.accumulation_steps = accumulation_steps
         self.micro_step_count = 0  # micro-batches accumulated in the current window
         self.window_count = 0  # windows whose inner step was taken
-        self._losses_finite = True  # the closure losses of the window so far
+
+    @property
+    def _in_update(self) -> bool:
+        return self.micro_step_count > 0
 
     @property
     def last_micro_step(self) -> bool:
@@ -124,6 +122,8 @@ class GradientAccumulation(WrappedOptimizer):
         the last micro-batch, whose gradient they get alone.
         """
         self._adopt_new_groups()
+        if self.micro_step_count == 0:
+            self._begin_update()
         if not self.last_micro_step:
             loss = None
             if closure is not None:
@@ -134,38 +134,32 @@ class GradientAccumulation(WrappedOptimizer):
             self.last_outcome = StepOutcome.ACCUMULATING
             return loss
         try:
-            self._before_inner_step()
             if closure is None:
                 self._end_window()
-                loss = self.inner.step()
+                loss = self._inner_step()
             else:
-                loss = self.inner.step(self._window_closure(closure))
+                loss = self._inner_step(self._window_closure(closure))
         except _NonFiniteWindow as bad:
             self._skip_window(str(bad))
             return None
-        self._after_inner_step()
         self.micro_step_count = 0
         self.window_count += 1
-        self._losses_finite = True
         self._stepped()
         return loss
 
-    def _note_loss(self, loss: object) -> None:
-        if self.check_finite and isinstance(loss, Tensor):
-            self._losses_finite = self._losses_finite and bool(loss.detach().isfinite().all())
-
     def _end_window(self) -> None:
         """The window's mean gradient, checked: raises _NonFiniteWindow for a bad window."""
-        grads = [p.grad for p in self._params() if p.grad is not None]
-        local = local_tensors(grads)  # DTensor gradients (FSDP2): each rank's shards, agreed below
+        seen: set[int] = set()
+        grads = []
+        for p in self._params():  # a parameter in two groups (or twice in one) is divided once
+            if p.grad is not None and id(p) not in seen:
+                seen.add(id(p))
+                grads.append(p.grad)
         if self.check_finite:
-            losses_bad, grads_bad = any_rank([not self._losses_finite, not all_finite(local)], grads)
-            if losses_bad:
-                raise _NonFiniteWindow("a non-finite loss")
-            if grads_bad:
-                raise _NonFiniteWindow("non-finite gradients")
-            if self.module is not None and not self._buffers_finite():
-                raise _NonFiniteWindow("non-finite buffers")
+            bad = self._non_finite(grads, "non-finite gradients")
+            if bad is not None:
+                raise _NonFiniteWindow(bad)
+        local = local_tensors(grads)  # DTensor gradients (FSDP2): each rank's shards
         if local and self.accumulation_steps > 1:
             torch._foreach_div_(local, float(self.accumulation_steps))
 
@@ -180,13 +174,11 @@ class GradientAccumulation(WrappedOptimizer):
         """
         self.inner.zero_grad(set_to_none=True)
         self.micro_step_count = 0
-        self._losses_finite = True
         self.last_outcome = None
 
     def _skip_window(self, what: str) -> None:
         self.inner.zero_grad(set_to_none=True)
         self.micro_step_count = 0
-        self._losses_finite = True
         self._skip_or_raise(what, self.window_count, "its gradients were discarded and the weights and inner "
                                                      "optimizer state are untouched")
 
@@ -216,7 +208,7 @@ class GradientAccumulation(WrappedOptimizer):
         no_grad = [i for i, p in enumerate(params) if p.grad is None] if self.micro_step_count else []
         return WrapperState(
             header={"accumulation_steps": self.accumulation_steps, "micro_step_count": self.micro_step_count,
-                    "window_count": self.window_count, "losses_finite": self._losses_finite, "no_grad": no_grad},
+                    "window_count": self.window_count, "no_grad": no_grad},
             per_param=grads,
         )
 
@@ -228,7 +220,6 @@ class GradientAccumulation(WrappedOptimizer):
         if micro >= self.accumulation_steps:
             raise ValueError(f"Invalid {owner} state_dict: micro_step_count {micro} must be below "
                              f"accumulation_steps {self.accumulation_steps}")
-        self._check_flag(header, "losses_finite")
         if not isinstance(header["no_grad"], list):
             raise ValueError(f"Invalid {owner} state_dict: no_grad {header['no_grad']!r} is not a list")
         for entry, p in zip(own.per_param, self._params(), strict=True):
@@ -244,7 +235,6 @@ class GradientAccumulation(WrappedOptimizer):
         header = own.header
         self.micro_step_count = int(header["micro_step_count"])
         self.window_count = int(header["window_count"])
-        self._losses_finite = header["losses_finite"]
         if self.micro_step_count:  # mid-window: the gradients summed so far
             no_grad = set(header["no_grad"])
             for i, (p, entry) in enumerate(zip(self._params(), own.per_param, strict=True)):

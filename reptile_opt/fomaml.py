@@ -20,38 +20,29 @@ import torch
 from torch import Tensor, nn
 from torch.optim import SGD, Optimizer
 
-from ._checks import check_bool, check_built_meta_optimizer, check_count, check_meta_optimizer_factory, check_rate
+from ._checks import MetaOptimizerFactory, check_built_meta_optimizer, check_meta_optimizer_factory, check_rate
+from ._state_codec import WrapperState
 from ._tensors import local_tensors
-from ._wrapper import (
-    StepOutcome,
-    WrappedOptimizer,
-    WrapperState,
-    check_inner,
-    check_saved_count,
-    materialize_state,
-    wrapped_chain,
-)
-from .distributed import any_rank
-from .functional import all_finite
+from ._wrapper import MetaWrapper, StepOutcome, check_inner
 
 __all__ = ["FirstOrderMAML"]
 
-MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 
-
-class FirstOrderMAML(WrappedOptimizer):
+class FirstOrderMAML(MetaWrapper):
     """First-order MAML over any inner optimizer; ``step()`` once per support or query backward.
 
     Args:
         inner: the optimizer of the inner loop (any ``torch.optim.Optimizer``); its
             ``param_groups`` are shared, so schedulers on this optimizer schedule α.
         inner_steps: L, the support steps per meta-iteration (an int ≥ 1).
-        meta_lr: β ≥ 0 (finite), the lr of the default meta optimizer ``SGD(lr=meta_lr)``.
+        meta_lr: β ≥ 0 (finite), the lr of the default meta optimizer ``SGD(lr=meta_lr)``
+            (default 1.0; refused beside ``meta_optimizer``, whose factory sets its own lr).
         meta_optimizer: a factory ``params -> Optimizer`` for the meta step, called with one
             param group per inner param group (the same parameters), e.g.
             ``functools.partial(torch.optim.Adam, lr=1e-3)``. Default: ``SGD(lr=meta_lr)``.
             Groups added later (``add_param_group``) get a meta group too.
-        reset_inner_state: clear the inner optimizer's state after every meta step, so each
+        reset_inner_state: a fresh inner optimizer after every meta-iteration, taken or
+            skipped (its state and the counters its step keeps in the param groups), so each
             task starts the inner optimizer afresh.
         on_nonfinite: what a non-finite meta-gradient (the query gradient at θ'), closure loss
             or, given ``module``, buffer does at the meta step: ``"raise"`` a
@@ -81,15 +72,14 @@ class FirstOrderMAML(WrappedOptimizer):
     ``SKIPPED`` after the meta step.
     """
 
-    STATE_KEYS = ("meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count", "steps_in_iteration",
-                  "losses_finite", "meta_fresh")
-    UPDATE = "meta step"
+    KEY = "fomaml"
+    NESTING_HINT = "wrap the plain inner optimizer once"
 
     def __init__(
         self,
         inner: Optimizer,
         inner_steps: int,
-        meta_lr: float = 1.0,
+        meta_lr: float | None = None,
         *,
         meta_optimizer: MetaOptimizerFactory | None = None,
         reset_inner_state: bool = False,
@@ -99,25 +89,17 @@ class FirstOrderMAML(WrappedOptimizer):
         module: nn.Module | None = None,
     ) -> None:
         check_inner(inner)
-        if any(isinstance(o, FirstOrderMAML) for o in wrapped_chain(inner)):
-            raise TypeError("Invalid inner optimizer: a FirstOrderMAML cannot be nested in another")
-        inner_steps = check_count("inner_steps", inner_steps)
-        meta_lr = check_rate("meta_lr", meta_lr)
-        check_bool("reset_inner_state", reset_inner_state)
+        if meta_lr is not None and meta_optimizer is not None:
+            raise ValueError(f"Invalid meta_lr: {meta_lr} is the default meta optimizer's lr; with meta_optimizer=, "
+                             f"set the lr in its factory, e.g. functools.partial(torch.optim.SGD, lr={meta_lr})")
+        meta_lr = check_rate("meta_lr", 1.0 if meta_lr is None else meta_lr)
         check_meta_optimizer_factory(meta_optimizer)
-        super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
-                         max_consecutive_skips=max_consecutive_skips, module=module)
+        super().__init__(inner, inner_steps, reset_inner_state=reset_inner_state, on_nonfinite=on_nonfinite,
+                         check_finite=check_finite, max_consecutive_skips=max_consecutive_skips, module=module)
         groups = [{"params": list(group["params"])} for group in inner.param_groups]
         self.meta_optimizer = SGD(groups, lr=meta_lr) if meta_optimizer is None else \
             check_built_meta_optimizer(meta_optimizer(groups), groups)
-        self._meta_fresh = False  # placeholder meta optimizer state (materialize_state), dropped at the meta step
-        self.inner_steps = inner_steps
-        self.reset_inner_state = reset_inner_state
-        self.inner_step_count = 0
-        self.meta_step_count = 0
-        self._steps_in_iteration = 0  # inner steps taken in the current meta-iteration
         self._start: list[Tensor] | None = None  # θ⁰ of the current meta-iteration
-        self._losses_finite = True  # the closure losses of the meta-iteration so far
 
     def _adopt_group(self, index: int, group: dict[str, Any]) -> None:
         """A new group steps in the meta optimizer too (mid-iteration it joins at the next one)."""
@@ -151,20 +133,15 @@ class FirstOrderMAML(WrappedOptimizer):
             return loss
         self._adopt_new_groups()
         if self._steps_in_iteration == 0:
+            self._begin_update()
             with torch.no_grad():
                 self._start = [p.detach().clone() for p in self._params()]
-        self._before_inner_step()
-        loss = self.inner.step(closure)
-        self._after_inner_step()
+        loss = self._inner_step(closure)
         self._note_loss(loss)
         self._steps_in_iteration += 1
         self.inner_step_count += 1
         self.last_outcome = StepOutcome.ACCUMULATING
         return loss
-
-    def _note_loss(self, loss: object) -> None:
-        if self.check_finite and isinstance(loss, Tensor):
-            self._losses_finite = self._losses_finite and bool(loss.detach().isfinite().all())
 
     @torch.no_grad()
     def meta_step(self) -> None:
@@ -173,80 +150,44 @@ class FirstOrderMAML(WrappedOptimizer):
             raise RuntimeError("FirstOrderMAML: meta_step() before any inner step of the meta-iteration")
         params = self._params()
         torch._foreach_copy_(local_tensors(params[:len(self._start)]), local_tensors(self._start))
-        bad = self._non_finite(params) if self.check_finite else None
+        bad = None
+        if self.check_finite:
+            bad = self._non_finite([p.grad for p in params if p.grad is not None], "a non-finite meta-gradient")
         self._start = None
-        self._steps_in_iteration = 0
-        self._losses_finite = True
         if bad is not None:
-            self._drop_poisoned_inner_state()
+            self._end_iteration(taken=False)
             self._skip_or_raise(bad, self.meta_step_count, "the parameters are back on θ⁰ and inner optimizer "
                                                            "state holding non-finite values was reset")
             return
-        if self._meta_fresh:  # the placeholder state materialize_state gave it: the first meta step starts afresh
-            self.meta_optimizer.state.clear()
-            self._meta_fresh = False
         self.meta_optimizer.step()
-        self.meta_step_count += 1
-        if self.reset_inner_state:
-            self.inner.state.clear()
+        self._end_iteration(taken=True)
         self._stepped()
-
-    def _non_finite(self, params: list[Tensor]) -> str | None:
-        """What is not finite at the meta step (a closure loss, the meta-gradient, a buffer), or None."""
-        grads = [p.grad for p in params if p.grad is not None]
-        losses_bad, grads_bad = any_rank([not self._losses_finite, not all_finite(local_tensors(grads))], grads)
-        if losses_bad:
-            return "a non-finite loss"
-        if grads_bad:
-            return "a non-finite meta-gradient"
-        if self.module is not None and not self._buffers_finite():
-            return "non-finite buffers"
-        return None
-
-    def _materialize(self) -> None:
-        super()._materialize()
-        if materialize_state(self.meta_optimizer):
-            self._meta_fresh = True
 
     def _state(self) -> WrapperState:
         start = self._start or []
+        meta, found = self._meta_state_dict()
         return WrapperState(
-            header={"meta_optimizer_type": type(self.meta_optimizer).__qualname__, "inner_steps": self.inner_steps,
-                    "inner_step_count": self.inner_step_count, "meta_step_count": self.meta_step_count,
-                    "steps_in_iteration": self._steps_in_iteration, "losses_finite": self._losses_finite,
-                    "meta_fresh": self._meta_fresh},
+            header={**self._counters_header(), "meta_placeholders": found},
             # θ⁰ mid-iteration; between iterations the parameters stand in, so the keys never change
             per_param=[{"start": (start[i] if i < len(start) else p).detach().clone()}
                        for i, p in enumerate(self._params())],
-            meta=self.meta_optimizer.state_dict(),
+            meta=meta,
         )
 
     def _check_state(self, own: WrapperState) -> None:
-        owner, header = "FirstOrderMAML", own.header
-        self._check_equal(header, "inner_steps", self.inner_steps)
-        for key in ("inner_step_count", "meta_step_count"):
-            check_saved_count(header, key, owner)
-        steps = check_saved_count(header, "steps_in_iteration", owner)
+        owner = "FirstOrderMAML"
+        self._check_counters(own, last=self.inner_steps)
+        steps = own.header["steps_in_iteration"]
         start = [entry["start"] for entry in own.per_param if "start" in entry]
-        if (steps > 0 and not start) or steps > self.inner_steps:
+        if steps > 0 and not start:
             raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {steps} into a meta-iteration "
-                             f"of {self.inner_steps}, with{'' if start else 'out'} its θ⁰ (start)")
+                             f"of {self.inner_steps}, without its θ⁰ (start)")
         if not all(isinstance(s, Tensor) for s in start) or \
                 [tuple(s.shape) for s in start] != [tuple(p.shape) for p in self._params()[:len(start)]]:
             raise ValueError(f"Invalid {owner} state_dict: start (θ⁰) does not match the parameters' shapes")
-        self._check_meta(own, self.meta_optimizer)
-        self._check_flag(header, "meta_fresh")
-        self._check_flag(header, "losses_finite")
 
     def _load_state(self, own: WrapperState) -> None:
-        assert own.meta is not None  # _check_state refused a state without it
-        self.meta_optimizer.load_state_dict(own.meta)
-        header = own.header
-        self.inner_step_count = int(header["inner_step_count"])
-        self.meta_step_count = int(header["meta_step_count"])
-        self._steps_in_iteration = int(header["steps_in_iteration"])
-        self._losses_finite = header["losses_finite"]
-        self._meta_fresh = header["meta_fresh"]
+        self._load_counters(own)
         start = [(entry["start"], p) for entry, p in zip(own.per_param, self._params(), strict=True)
                  if "start" in entry]
         self._start = [s.to(p.device, p.dtype, copy=True) for s, p in start] if self._steps_in_iteration else None
@@ -254,4 +195,3 @@ class FirstOrderMAML(WrappedOptimizer):
     def __repr__(self) -> str:
         return (f"FirstOrderMAML(inner={type(self.inner).__name__}, inner_steps={self.inner_steps}, "
                 f"meta_optimizer={type(self.meta_optimizer).__name__})")
-

@@ -62,9 +62,9 @@ class LerpSGD(Optimizer):
 
         A ``None`` target leaves its parameter as it is (as a ``None`` gradient does in
         torch.optim). Every target must have its parameter's shape (a target that would
-        broadcast is refused before any weight moves). It runs ``step()``, so step hooks, the profiler's range and LR schedulers
-        see a step; the lr is read from the group when the step runs, so a step pre hook may
-        still change it.
+        broadcast is refused before any weight moves). It runs ``step()``, so step hooks, the
+        profiler's range and LR schedulers see a step; the lr is read from the group when the
+        step runs, so a step pre hook may still change it.
         """
         if len(targets) != len(self.param_groups):
             raise ValueError(f"LerpSGD.step_toward: {len(targets)} target lists for {len(self.param_groups)} "

@@ -23,13 +23,14 @@ from torch.optim import Optimizer
 from torch.utils.hooks import RemovableHandle
 
 from ._checks import (
+    MetaOptimizerFactory,
     check_bool,
     check_built_meta_optimizer,
-    check_count,
     check_meta_optimizer_factory,
     check_rate,
 )
 from ._compile import eager
+from ._state_codec import WrapperState
 from ._tensors import (
     Layout,
     common_device_and_dtype,
@@ -38,25 +39,17 @@ from ._tensors import (
     local_tensors,
     meta_copy,
     meta_dtype,
+    poisoned_state,
     regroup,
     sharded,
 )
-from ._wrapper import (
-    StepOutcome,
-    WrappedOptimizer,
-    WrapperState,
-    check_inner,
-    check_saved_count,
-    materialize_state,
-    wrapped_chain,
-)
+from ._wrapper import MetaWrapper, StepOutcome, WrappedOptimizer, check_inner
 from .distributed import all_reduce_mean, any_rank, check_process_group
 from .functional import all_finite, default_foreach, found_non_finite_
-from .lerp_sgd import LerpSGD, apply_meta_step, is_plain_sgd
+from .lerp_sgd import LerpSGD, apply_meta_step
 
-__all__ = ["ReptileOptimizer", "apply_meta_step", "is_plain_sgd"]
+__all__ = ["ReptileOptimizer"]
 
-MetaOptimizerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 MetaStepHook = Callable[["ReptileOptimizer"], None]
 SHARDED_LOCAL_MODE = (
     "Invalid process_group: local mode over sharded (FSDP2 / DTensor) parameters is not supported: under "
@@ -65,7 +58,7 @@ SHARDED_LOCAL_MODE = (
 )
 
 
-class ReptileOptimizer(WrappedOptimizer):
+class ReptileOptimizer(MetaWrapper):
     """Reptile (Nichol et al. 2018) over any inner optimizer; Lookahead is a special case.
 
     Args:
@@ -73,8 +66,9 @@ class ReptileOptimizer(WrappedOptimizer):
             ``ReptileOptimizer``). Its ``param_groups`` are shared, so schedulers on this
             optimizer schedule α.
         inner_steps: L, the inner steps per meta-iteration (an int ≥ 1).
-        meta_lr: β ≥ 0 (finite), the lr of the default meta optimizer ``LerpSGD(lr=meta_lr)``.
-            The default 0.5 is the paper's β (timm's Lookahead defaults to 0.5 too). β = 1 with
+        meta_lr: β ≥ 0 (finite), the lr of the default meta optimizer ``LerpSGD(lr=meta_lr)``
+            (refused beside ``meta_optimizer``, whose factory sets its own lr). The default 0.5
+            is the paper's β (timm's Lookahead defaults to 0.5 too). β = 1 with
             ``reset_inner_state=False`` lands on θᴸ at every meta step, which makes the run the
             inner optimizer's own trajectory (plain training, not Reptile); β = 0 never moves.
         meta_optimizer: a factory ``params -> Optimizer`` for the meta step, called with one
@@ -82,8 +76,9 @@ class ReptileOptimizer(WrappedOptimizer):
             ``functools.partial(torch.optim.Adam, lr=1e-3)``; it steps on the pseudo-gradient
             θ_meta − θᴸ, set as ``.grad``. Default: ``LerpSGD(lr=meta_lr)``, the same SGD step
             computed as a lerp without gradient buffers.
-        reset_inner_state: clear the inner optimizer's state (momenta, Adam moments) after
-            every meta step, so each meta-iteration starts the inner optimizer afresh.
+        reset_inner_state: a fresh inner optimizer after every meta-iteration, taken or
+            skipped: its state (momenta, Adam moments) and the counters its step keeps in the
+            param groups (LAMB's and Adan's ``step``) are dropped; the hyperparameters stay.
         foreach: multi-tensor kernels in the meta step's lerp and copy; ``None`` (default)
             uses them wherever the meta weights (one device, native tensors) take them, CPU
             included, as ``torch.nn.utils.clip_grad_norm_`` does: the kernels work in place,
@@ -124,20 +119,27 @@ class ReptileOptimizer(WrappedOptimizer):
     (param groups, the non-finite policy, the versioned state_dict) is ``WrappedOptimizer``'s.
 
     Call ``step()`` once per inner step; every ``inner_steps``-th call also does the meta step.
+    Wrapping a ``GradientAccumulation``, L counts its windows (the steps it takes).
+
+    **The meta weights follow the model.** Each meta-iteration starts from the parameters as
+    they are at its first ``step()``: a write to the parameters between meta-iterations (a
+    ``load_state_dict`` after building the optimizer, a clamp, a re-initialisation) is where
+    the next one starts, as with torch.optim. A write in the middle of a meta-iteration is part
+    of the exploration θᴸ that the meta step moves toward.
     Buffers (BatchNorm running statistics) are not meta-learned: they follow the inner
     trajectory. Parameters with ``requires_grad=False`` sit out the meta step: they are neither
     interpolated nor reset, and their meta copy follows them.
     """
 
-    STATE_KEYS = ("meta_optimizer_type", "inner_steps", "inner_step_count", "meta_step_count", "steps_in_iteration",
-                  "losses_finite", "meta_fresh")
-    UPDATE = "meta step"
+    KEY = "reptile"
+    STATE_KEYS = (*MetaWrapper.STATE_KEYS, "master_weights", "iteration_begun")
+    NESTING_HINT = "wrap the plain inner optimizer once (one meta step per inner_steps inner steps)"
 
     def __init__(
         self,
         inner: Optimizer,
         inner_steps: int,
-        meta_lr: float = 0.5,
+        meta_lr: float | None = None,
         *,
         meta_optimizer: MetaOptimizerFactory | None = None,
         reset_inner_state: bool = False,
@@ -150,15 +152,11 @@ class ReptileOptimizer(WrappedOptimizer):
         module: nn.Module | None = None,
     ) -> None:
         check_inner(inner)
-        if any(isinstance(o, ReptileOptimizer) for o in wrapped_chain(inner)):
-            raise TypeError(
-                "Invalid inner optimizer: a ReptileOptimizer cannot be nested in another; wrap "
-                "the plain inner optimizer once (one meta step per inner_steps inner steps)"
-            )
-        inner_steps = check_count("inner_steps", inner_steps)
-        meta_lr = check_rate("meta_lr", meta_lr)
+        if meta_lr is not None and meta_optimizer is not None:
+            raise ValueError(f"Invalid meta_lr: {meta_lr} is the default meta optimizer's lr; with meta_optimizer=, "
+                             f"set the lr in its factory, e.g. functools.partial(torch.optim.SGD, lr={meta_lr})")
+        meta_lr = check_rate("meta_lr", 0.5 if meta_lr is None else meta_lr)
         check_meta_optimizer_factory(meta_optimizer)
-        check_bool("reset_inner_state", reset_inner_state)
         if foreach is not None:
             check_bool("foreach", foreach)
         check_bool("master_weights", master_weights)
@@ -167,9 +165,8 @@ class ReptileOptimizer(WrappedOptimizer):
         is_sharded = sharded(p for group in inner.param_groups for p in group["params"])
         if is_sharded and process_group is not None:
             raise ValueError(SHARDED_LOCAL_MODE)
-        super().__init__(inner, on_nonfinite=on_nonfinite, check_finite=check_finite,
-                         max_consecutive_skips=max_consecutive_skips, module=module)
-
+        # Allocated (and the factory checked) before anything changes; filled from the
+        # parameters as each meta-iteration begins.
         meta_groups = [meta_copy(group["params"], master_weights) for group in inner.param_groups]
         meta_param_groups = [{"params": weights} for weights in meta_groups]
         if meta_optimizer is None:
@@ -179,28 +176,29 @@ class ReptileOptimizer(WrappedOptimizer):
             meta: Optimizer = LerpSGD(meta_param_groups, lr=meta_lr, foreach=lerp_foreach)
         else:
             meta = check_built_meta_optimizer(meta_optimizer(meta_param_groups), meta_param_groups)
+        super().__init__(inner, inner_steps, reset_inner_state=reset_inner_state, on_nonfinite=on_nonfinite,
+                         check_finite=check_finite, max_consecutive_skips=max_consecutive_skips, module=module)
 
-        self.inner_steps = inner_steps
-        self.reset_inner_state = reset_inner_state
         self.foreach = foreach
         self.process_group = process_group
         self.master_weights = master_weights
         self.meta_optimizer = meta
-        self._meta_fresh = False  # placeholder meta optimizer state (materialize_state), dropped at the meta step
         self._meta_groups = meta_groups
         self._sharded = is_sharded  # DTensor parameters (FSDP2): the meta step works on local shards
         # The meta weights' layout, or None until _follow_params next looks (only this class
         # moves them).
         self._meta_layout: Layout | None = None
-        self.inner_step_count = 0
-        self.meta_step_count = 0
-        self._steps_in_iteration = 0
-        self._losses_finite: Tensor | None = None  # running AND over this iteration's losses
+        self._begun = False  # the meta weights hold this meta-iteration's start
         self._meta_step_pre_hooks: OrderedDict[int, MetaStepHook] = OrderedDict()
         self._meta_step_post_hooks: OrderedDict[int, MetaStepHook] = OrderedDict()
 
     def meta_parameters(self) -> Iterator[Tensor]:
-        """The meta weights θ_meta, in the order of the inner optimizer's parameters."""
+        """The meta weights θ_meta, in the order of the inner optimizer's parameters (between
+        meta-iterations, the parameters' values: where the next one starts)."""
+        if not self._begun:
+            self._adopt_new_groups()
+            self._follow_params()
+            self._take_start()
         for weights in self._meta_groups:
             yield from weights
 
@@ -220,6 +218,12 @@ class ReptileOptimizer(WrappedOptimizer):
         self._meta_step_post_hooks[handle.id] = hook
         return handle
 
+    def sync_lookahead(self) -> None:
+        """End the meta-iteration now, with a meta step on the inner steps taken so far (none:
+        nothing happens), so the model holds the meta weights. timm's train loop calls it at the
+        end of every epoch, before validating and saving, as for its Lookahead."""
+        self.meta_step()
+
     @contextlib.contextmanager
     def swap_meta_weights(self) -> Iterator[None]:
         """Put the model on the meta weights θ_meta for the ``with`` block, then back, exactly.
@@ -228,23 +232,27 @@ class ReptileOptimizer(WrappedOptimizer):
         ending it: ``with opt.swap_meta_weights(): evaluate(model)``. On leaving the block,
         an exception included, the trainable parameters get their explored values back bit
         for bit, so training continues as if the block had not run. It costs one temporary
-        copy of the trainable parameters. Buffers (BatchNorm running statistics) are not
+        copy of the trainable parameters. Between meta-iterations the model already holds the
+        meta weights, and nothing is swapped. Buffers (BatchNorm running statistics) are not
         swapped: they are not meta-learned and stay as the inner trajectory left them, so
         the block sees them as they are and anything it changes in them stays changed (use
         ``model.eval()`` inside). Parameters with ``requires_grad=False`` keep their values.
         Stepping this optimizer (or its inner one) inside the block raises ``RuntimeError``.
         """
-        with torch.no_grad():
-            self._adopt_new_groups()
-            self._follow_params()
-            explored_groups, meta_groups, _, _ = self._split_frozen()
-            explored = [p for group in explored_groups for p in group]
-            meta_flat = [m for group in meta_groups for m in group]
-            if self._sharded:
-                explored, meta_flat = local_tensors(explored), local_tensors(meta_flat)
-            saved = [p.detach().clone(memory_format=torch.preserve_format) for p in explored]
-            foreach = self.foreach is not False  # _foreach_copy_ takes mixed devices and dtypes too
-            copy_(explored, meta_flat, foreach)
+        explored: list[Tensor] = []
+        saved: list[Tensor] = []
+        foreach = self.foreach is not False  # _foreach_copy_ takes mixed devices and dtypes too
+        if self._begun:
+            with torch.no_grad():
+                self._adopt_new_groups()
+                self._follow_params()
+                explored_groups, meta_groups = self._trainable_groups()
+                explored = _flat(explored_groups)
+                meta_flat = _flat(meta_groups)
+                if self._sharded:
+                    explored, meta_flat = local_tensors(explored), local_tensors(meta_flat)
+                saved = [p.detach().clone(memory_format=torch.preserve_format) for p in explored]
+                copy_(explored, meta_flat, foreach)
 
         def refuse(*_: Any) -> None:
             raise RuntimeError(
@@ -273,10 +281,12 @@ class ReptileOptimizer(WrappedOptimizer):
 
         With a closure, the losses it returns are checked (without a host sync) at the meta step.
         """
-        self._adopt_new_groups_eagerly()
-        loss = self.inner.step(closure)
-        finite = loss.detach().isfinite().all() if self.check_finite and isinstance(loss, Tensor) else None
-        if self._count_inner_step(finite):
+        self._adopt_new_groups()
+        if not self._begun:
+            self._begin_iteration()
+        loss = self._inner_step(closure)
+        self._note_loss(loss)
+        if self._count_inner_step():
             self.meta_step()
         return loss
 
@@ -285,62 +295,100 @@ class ReptileOptimizer(WrappedOptimizer):
         """Meta step now: move the meta weights toward the model's, then reset the model to them.
 
         With no inner step since the last meta step there is nothing to meta-learn from: it
-        does nothing and is not counted.
+        does nothing and is not counted. Three phases: the targets θᴸ, their check, the update.
         """
         if self._steps_in_iteration == 0:
             return
         uniform = self._prepare_meta_step()
         for hook in list(self._meta_step_pre_hooks.values()):
             hook(self)
-        explored_groups, meta_groups, frozen_explored, frozen_meta = self._split_frozen()
-        explored = [p for group in explored_groups for p in group]
-        meta_flat = [m for group in meta_groups for m in group]
-        foreach = self._foreach_for(uniform)
-        if self._sharded:  # FSDP2: the elementwise work runs on each rank's shards, no communication
-            explored_local, meta_local = local_tensors(explored), local_tensors(meta_flat)
-        else:
-            explored_local, meta_local = explored, meta_flat
-        targets, target_groups, losses_flag = explored, explored_groups, None
-        if self.process_group is not None and explored:
-            targets, losses_flag = self._average_over_group(explored)
-            target_groups = regroup(targets, explored_groups)
-        if self.master_weights and explored and not (uniform and explored[0].dtype == meta_flat[0].dtype):
-            # θᴸ in the meta weights' fp32, so the pseudo-gradient and the lerp are fp32 too
-            targets = [t if t.dtype == m.dtype else t.to(m.dtype) for t, m in zip(targets, meta_flat, strict=True)]
-            target_groups = regroup(targets, explored_groups)
+        explored_groups, meta_groups = self._trainable_groups()
+        target_groups, losses_flag = self._targets(explored_groups, meta_groups)
         if self.check_finite:
-            # The targets are the explored weights, overwritten below, or fresh buffers: the
-            # in-place AMP check may run on them.
-            found = found_non_finite_(local_tensors(targets) if self._sharded else targets,
-                                      uniform=uniform) if targets else None
-            if losses_flag is None:
-                losses_bad = self._losses_finite is not None and not bool(self._losses_finite)
-            else:
-                losses_bad = bool(losses_flag)
-            weights_bad = found is not None and bool(found)
-            if self._sharded:  # each rank saw its shards only: all raise or skip together
-                losses_bad, weights_bad = any_rank([losses_bad, weights_bad], explored)
-            if losses_bad:
-                self._non_finite(explored_local, meta_local, foreach, "a non-finite loss")
+            bad = self._check_targets(target_groups, losses_flag, uniform)
+            if bad is not None:
+                self._reject(explored_groups, meta_groups, bad, uniform)
                 return
-            if weights_bad:
-                self._non_finite(explored_local, meta_local, foreach, "non-finite weights")
-                return
-            if self.module is not None and not self._buffers_finite():
-                self._non_finite(explored_local, meta_local, foreach, "non-finite buffers")
-                return
+        self._apply(explored_groups, meta_groups, target_groups, uniform)
 
-        if self._meta_fresh:  # the placeholder state materialize_state gave it: the first meta step starts afresh
-            self.meta_optimizer.state.clear()
-            self._meta_fresh = False
+    # --- the meta step's phases -------------------------------------------------------------
+
+    def _targets(self, explored_groups: list[list[Tensor]], meta_groups: list[list[Tensor]]
+                 ) -> tuple[list[list[Tensor]], Tensor | None]:
+        """θᴸ as the meta step reads it: the explored weights themselves, or, in local mode,
+        their average over the process group (with the ranks' loss flags), and under master
+        weights in the meta weights' fp32."""
+        if self.process_group is None and not self.master_weights:
+            return explored_groups, None  # the common case
+        targets, flag = _flat(explored_groups), None
+        if self.process_group is not None and targets:
+            targets, flag = self._average_over_group(targets)
+        if self.master_weights:
+            targets = [t if t.dtype == m.dtype else t.to(m.dtype) for t, m in zip(targets, _flat(meta_groups),
+                                                                                  strict=True)]
+        return regroup(targets, explored_groups), flag
+
+    def _check_targets(self, target_groups: list[list[Tensor]], losses_flag: Tensor | None,
+                       uniform: bool) -> str | None:
+        """What is not finite (a loss, θᴸ, a buffer), or None. The targets are the explored
+        weights, overwritten afterwards, or fresh buffers: the in-place AMP check may run on them."""
+        targets = _flat(target_groups)
+        found = found_non_finite_(local_tensors(targets) if self._sharded else targets,
+                                  uniform=uniform) if targets else None
+        losses_bad = self._losses_bad() if losses_flag is None else bool(losses_flag)
+        weights_bad = found is not None and bool(found)
+        if self._sharded:  # each rank saw its shards only: all raise or skip together
+            losses_bad, weights_bad = any_rank([losses_bad, weights_bad], targets)
+        if losses_bad:
+            return "a non-finite loss"
+        if weights_bad:
+            return "non-finite weights"
+        if self.module is not None and not all_finite([b for b in self._buffers() if b.is_floating_point()]):
+            return "non-finite buffers"
+        return None
+
+    def _apply(self, explored_groups: list[list[Tensor]], meta_groups: list[list[Tensor]],
+               target_groups: list[list[Tensor]], uniform: bool) -> None:
+        """The meta optimizer's step on θ_meta toward θᴸ, then the model put on the result."""
+        written_check = self.check_finite and not isinstance(self.meta_optimizer, LerpSGD)
+        before = [m.clone() for m in _flat(meta_groups)] if written_check else None
         apply_meta_step(self.meta_optimizer, meta_groups, target_groups)
-        copy_(explored_local, meta_local, foreach)
-        if frozen_meta:
-            copy_(local_tensors(frozen_meta), local_tensors(frozen_explored), foreach)
-        self._count_meta_step()
+        if before is not None and self._written_non_finite(meta_groups, before):
+            self._reject(explored_groups, meta_groups, "non-finite meta weights written by the meta optimizer",
+                         uniform)
+            return
+        explored, meta_flat = _flat(explored_groups), _flat(meta_groups)
+        if self._sharded:  # FSDP2: the elementwise work runs on each rank's shards, no communication
+            explored, meta_flat = local_tensors(explored), local_tensors(meta_flat)
+        copy_(explored, meta_flat, self._foreach_for(uniform))
+        self._end_meta_iteration(taken=True)
         for hook in list(self._meta_step_post_hooks.values()):
             hook(self)
-        self._stepped()  # after the hooks: what they leave in the buffers is the next iteration's start
+        self._stepped()
+
+    def _written_non_finite(self, meta_groups: list[list[Tensor]], before: list[Tensor]) -> bool:
+        """After a meta optimizer other than LerpSGD: the meta weights it wrote are not all finite
+        (Adam over fp16, where eps rounds to 0). Then they, and its state, are put back."""
+        meta_flat = _flat(meta_groups)
+        (bad,) = any_rank([not all_finite(local_tensors(meta_flat))], meta_flat)
+        if bad:
+            copy_(meta_flat, before, foreach=False)
+            for index in poisoned_state(self.meta_optimizer, meta_flat):
+                self.meta_optimizer.state.pop(meta_flat[index], None)
+        return bool(bad)
+
+    @eager
+    def _reject(self, explored_groups: list[list[Tensor]], meta_groups: list[list[Tensor]], what: str,
+                uniform: bool) -> None:
+        """Put the model back on the meta weights, end the meta-iteration untaken, then skip or raise."""
+        explored, meta_flat = _flat(explored_groups), _flat(meta_groups)
+        if self._sharded:
+            explored, meta_flat = local_tensors(explored), local_tensors(meta_flat)
+        copy_(explored, meta_flat, self._foreach_for(uniform))
+        self._end_meta_iteration(taken=False)
+        reset = "was dropped (reset_inner_state)" if self.reset_inner_state else "holding non-finite values was reset"
+        self._skip_or_raise(what, self.meta_step_count, "the meta weights are untouched, the model was put back "
+                                                        f"on them and inner optimizer state {reset}")
 
     # --- internals ------------------------------------------------------------------------
     #
@@ -348,19 +396,40 @@ class ReptileOptimizer(WrappedOptimizer):
     # meta step (the finiteness check, the lerp, the copies) is traced.
 
     @eager
-    def _adopt_new_groups_eagerly(self) -> None:
-        self._adopt_new_groups()
-        self._before_inner_step()
+    def _begin_iteration(self) -> None:
+        """The meta-iteration starts from the parameters as they are now."""
+        self._begin_update()
+        self._follow_params()
+        self._take_start()
+        self._begun = True
+
+    @torch.no_grad()
+    def _take_start(self) -> None:
+        """The meta weights := the parameters (under master weights, only where the parameter is no
+        longer the fp32 meta weight rounded: a write from outside)."""
+        params, meta_flat = self._params(), _flat(self._meta_groups)
+        if self._sharded:
+            params, meta_flat = local_tensors(params), local_tensors(meta_flat)
+        if not self.master_weights:
+            copy_(meta_flat, params, self._foreach_for(self._meta_layout is not None and self._meta_layout[0]
+                                                       is not None))
+            return
+        for p, m in zip(params, meta_flat, strict=True):
+            if p.dtype == m.dtype:
+                m.copy_(p)
+            else:
+                m.copy_(torch.where(p == m.to(p.dtype), m, p.to(m.dtype)))
 
     @eager
-    def _count_inner_step(self, loss_finite: Tensor | None) -> bool:
-        """Count the inner step (and AND its loss's finiteness in); is the meta step due?"""
+    def _count_inner_step(self) -> bool:
+        """Count the inner step; is the meta step due? A wrapped inner optimizer's step counts when
+        it stepped (a GradientAccumulation's window)."""
+        self.last_outcome = StepOutcome.ACCUMULATING
+        inner = self.inner
+        if isinstance(inner, WrappedOptimizer) and inner.last_outcome is not StepOutcome.STEPPED:
+            return False
         self.inner_step_count += 1
         self._steps_in_iteration += 1
-        self.last_outcome = StepOutcome.ACCUMULATING
-        self._after_inner_step()
-        if loss_finite is not None:
-            self._losses_finite = loss_finite if self._losses_finite is None else self._losses_finite & loss_finite
         return self._steps_in_iteration >= self.inner_steps
 
     @eager
@@ -369,11 +438,9 @@ class ReptileOptimizer(WrappedOptimizer):
         return self._follow_params()
 
     @eager
-    def _count_meta_step(self) -> None:
-        self.meta_step_count += 1
-        self._end_iteration()
-        if self.reset_inner_state:
-            self.inner.state.clear()
+    def _end_meta_iteration(self, taken: bool) -> None:
+        self._end_iteration(taken)
+        self._begun = False
 
     def _average_over_group(self, explored: list[Tensor]) -> tuple[list[Tensor], Tensor | None]:
         """Local mode: θᴸ averaged over the process group in one bucketed all-reduce.
@@ -383,8 +450,9 @@ class ReptileOptimizer(WrappedOptimizer):
         """
         flag = None
         if self.check_finite:
-            flag = (torch.zeros(1, device=explored[0].device) if self._losses_finite is None
-                    else self._losses_finite.logical_not())
+            finite = self._losses_finite
+            flag = torch.tensor([0.0 if finite is True else 1.0], device=explored[0].device) \
+                if isinstance(finite, bool) else finite.logical_not().reshape(1).to(explored[0].device)
         return all_reduce_mean(explored, self.process_group, flag=flag)
 
     def _foreach_for(self, uniform: bool) -> bool:
@@ -412,7 +480,10 @@ class ReptileOptimizer(WrappedOptimizer):
 
     def _adopt_new_groups(self) -> None:
         super()._adopt_new_groups()
-        for i, (group, weights) in enumerate(zip(self.inner.param_groups, self._meta_groups, strict=True)):
+        groups = self.inner.param_groups
+        if len(groups) == 1 and len(groups[0]["params"]) == len(self._meta_groups[0]):
+            return  # the common case
+        for i, (group, weights) in enumerate(zip(groups, self._meta_groups, strict=True)):
             if len(group["params"]) != len(weights):
                 raise RuntimeError(
                     f"ReptileOptimizer: param group {i} now has {len(group['params'])} parameters "
@@ -429,13 +500,12 @@ class ReptileOptimizer(WrappedOptimizer):
         case is one pass over the parameters: the meta weights' layout is cached, as only this
         class moves them.
         """
-        groups = self.param_groups
-        params = groups[0]["params"] if len(groups) == 1 else [p for g in groups for p in g["params"]]
+        params = self._params()
         key = common_device_and_dtype(params)
         if key is not None:
             key = (key[0], meta_dtype(key[1], self.master_weights))
             if self._meta_layout is None:
-                self._meta_layout = layout(list(self.meta_parameters()))
+                self._meta_layout = layout(_flat(self._meta_groups))
             if key == self._meta_layout[0]:
                 return True
         for i, (group, weights) in enumerate(zip(self.param_groups, self._meta_groups, strict=True)):
@@ -444,7 +514,7 @@ class ReptileOptimizer(WrappedOptimizer):
                 if m.device != p.device or m.dtype != dtype:
                     m.data = m.data.to(device=p.device, dtype=dtype)
                     self._follow_meta_state(m, self.meta_optimizer.param_groups[i])
-        self._meta_layout = layout(list(self.meta_parameters()))  # now the parameters' layout
+        self._meta_layout = layout(_flat(self._meta_groups))  # now the parameters' layout
         return key is not None
 
     def _follow_meta_state(self, weight: Tensor, group: dict[str, Any]) -> None:
@@ -462,8 +532,10 @@ class ReptileOptimizer(WrappedOptimizer):
             else:
                 state[key] = value.to(device=weight.device)
 
-    def _split_frozen(self) -> tuple[list[list[Tensor]], list[list[Tensor]], list[Tensor], list[Tensor]]:
-        explored_groups, meta_groups, frozen_explored, frozen_meta = [], [], [], []
+    def _trainable_groups(self) -> tuple[list[list[Tensor]], list[list[Tensor]]]:
+        """The explored weights and their meta weights, per group, without the frozen parameters
+        (``requires_grad=False``): those sit out the meta step, and their meta weights follow them."""
+        explored_groups, meta_groups = [], []
         for group, weights in zip(self.param_groups, self._meta_groups, strict=True):
             params = group["params"]
             if all(p.requires_grad for p in params):  # the common case: no list building
@@ -472,80 +544,45 @@ class ReptileOptimizer(WrappedOptimizer):
                 continue
             explored_groups.append([p for p in params if p.requires_grad])
             meta_groups.append([m for p, m in zip(params, weights, strict=True) if p.requires_grad])
-            frozen_explored += [p for p in params if not p.requires_grad]
-            frozen_meta += [m for p, m in zip(params, weights, strict=True) if not p.requires_grad]
-        return explored_groups, meta_groups, frozen_explored, frozen_meta
-
-    def _end_iteration(self) -> None:
-        self._steps_in_iteration = 0
-        self._losses_finite = None
-
-    @eager
-    def _non_finite(self, explored: list[Tensor], meta: list[Tensor], foreach: bool, what: str) -> None:
-        """Put the model back on the meta weights, drop poisoned inner state, then skip or raise."""
-        copy_(explored, meta, foreach)
-        self._end_iteration()
-        self._drop_poisoned_inner_state()
-        self._skip_or_raise(what, self.meta_step_count,
-                            "the meta weights are untouched, the model was put back on them and inner "
-                            "optimizer state holding non-finite values was reset")
+        return explored_groups, meta_groups
 
     # --- state_dict ----------------------------------------------------------------------
 
-    def _materialize(self) -> None:
-        super()._materialize()
-        if not isinstance(self.meta_optimizer, LerpSGD) and materialize_state(self.meta_optimizer):
-            self._meta_fresh = True
-
     def _state(self) -> WrapperState:
-        self._follow_params()
-        flag = None if self._losses_finite is None else bool(self._losses_finite)
+        meta_weights = list(self.meta_parameters())  # between meta-iterations: the parameters' values
+        meta, found = self._meta_state_dict()
         return WrapperState(
-            header={"meta_optimizer_type": type(self.meta_optimizer).__qualname__,
-                    "inner_steps": self.inner_steps, "inner_step_count": self.inner_step_count,
-                    "meta_step_count": self.meta_step_count, "steps_in_iteration": self._steps_in_iteration,
-                    "losses_finite": flag, "meta_fresh": self._meta_fresh},
-            per_param=[{"meta_weight": m} for m in self.meta_parameters()],
-            meta=self.meta_optimizer.state_dict(),
+            header={**self._counters_header(), "meta_placeholders": found, "master_weights": self.master_weights,
+                    "iteration_begun": self._begun},
+            per_param=[{"meta_weight": m} for m in meta_weights],
+            meta=meta,
         )
 
     def _check_state(self, own: WrapperState) -> None:
         owner, header = "ReptileOptimizer", own.header
         self._follow_params()
-        self._check_equal(header, "inner_steps", self.inner_steps)
-        counts = {key: check_saved_count(header, key, owner)
-                  for key in ("inner_step_count", "meta_step_count", "steps_in_iteration")}
-        if counts["steps_in_iteration"] >= self.inner_steps:
-            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
-                             f"must be below inner_steps {self.inner_steps}")
-        if counts["steps_in_iteration"] > counts["inner_step_count"]:
-            raise ValueError(f"Invalid {owner} state_dict: steps_in_iteration {counts['steps_in_iteration']} "
-                             f"exceeds inner_step_count {counts['inner_step_count']}")
-        self._check_flag(header, "losses_finite", optional=True)
-        self._check_flag(header, "meta_fresh")
-        self._check_meta(own, self.meta_optimizer)
+        self._check_equal(header, "master_weights", self.master_weights)
+        self._check_flag(header, "iteration_begun")
+        self._check_counters(own, last=self.inner_steps - 1)
         saved = [entry.get("meta_weight") for entry in own.per_param]
-        for src, dst in zip(saved, self.meta_parameters(), strict=True):
+        for src, dst in zip(saved, _flat(self._meta_groups), strict=True):
             if not isinstance(src, Tensor) or src.shape != dst.shape:
                 shape = tuple(src.shape) if isinstance(src, Tensor) else type(src).__name__
                 raise ValueError(f"Invalid {owner} state_dict: a meta_weight of shape {shape} does not match "
                                  f"{tuple(dst.shape)}")
+            if src.dtype != dst.dtype and src.is_floating_point() and dst.is_floating_point() and \
+                    torch.finfo(src.dtype).bits > torch.finfo(dst.dtype).bits:
+                raise ValueError(f"Invalid {owner} state_dict: a meta_weight of dtype {src.dtype} would be rounded "
+                                 f"to {dst.dtype}; build the optimizer with the settings it was saved with")
         if not all_finite(local_tensors([t for t in saved if t is not None])):
             raise ValueError(f"Invalid {owner} state_dict: meta_weight values are not all finite")
 
     def _load_state(self, own: WrapperState) -> None:
-        assert own.meta is not None  # _check_state refused a state without it
-        self.meta_optimizer.load_state_dict(own.meta)
+        self._load_counters(own)
         with torch.no_grad():
-            for entry, dst in zip(own.per_param, self.meta_parameters(), strict=True):
+            for entry, dst in zip(own.per_param, _flat(self._meta_groups), strict=True):
                 dst.copy_(entry["meta_weight"])
-        header = own.header
-        self.inner_step_count = int(header["inner_step_count"])
-        self.meta_step_count = int(header["meta_step_count"])
-        self._steps_in_iteration = int(header["steps_in_iteration"])
-        flag = header["losses_finite"]
-        self._losses_finite = None if flag is None else torch.tensor(flag)
-        self._meta_fresh = header["meta_fresh"]
+        self._begun = bool(own.header["iteration_begun"])
 
     def __repr__(self) -> str:
         return (
@@ -554,3 +591,7 @@ class ReptileOptimizer(WrappedOptimizer):
             f"(lr={self.meta_optimizer.param_groups[0]['lr']}), "
             f"reset_inner_state={self.reset_inner_state}, on_nonfinite={self.on_nonfinite!r})"
         )
+
+
+def _flat(groups: list[list[Tensor]]) -> list[Tensor]:
+    return groups[0] if len(groups) == 1 else [t for group in groups for t in group]

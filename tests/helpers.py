@@ -45,3 +45,24 @@ def batch(seed):
     """Five (x, y) regression samples for ``small_model``, drawn from ``seed``."""
     g = torch.Generator().manual_seed(seed)
     return torch.randn(5, 3, generator=g), torch.randn(5, 1, generator=g)
+
+
+WRAPPER_KEYS = ("reptile", "accumulation", "fomaml")  # each wrapper's state_dict prefix
+
+
+def wrapper_header(state_dict: dict, key: str | None = None) -> dict:
+    """A wrapper's own entries in its state_dict: the first param group's ``KEY`` dict (every
+    group holds the same; docs: the wrapper contract). ``key`` None: the outermost wrapper's."""
+    group = state_dict["param_groups"][0]
+    if key is None:
+        key = next(k for k in WRAPPER_KEYS if isinstance(group.get(k), dict))
+    return group[key]
+
+
+def edit_wrapper_header(state_dict: dict, drop: str | None = None, **changes) -> None:
+    """Change the wrapper's header in every param group, in place (or drop one of its keys)."""
+    key = next(k for k in WRAPPER_KEYS if isinstance(state_dict["param_groups"][0].get(k), dict))
+    for group in state_dict["param_groups"]:
+        group[key] = {**group[key], **changes}
+        if drop is not None:
+            del group[key][drop]

@@ -102,7 +102,7 @@ def test_meta_optimizer_factory_and_inner_state_reset():
     batch = (torch.randn(4, 3), torch.randn(4, 1))
     _meta_iteration(model, opt, batch, batch, 1)
     assert isinstance(opt.meta_optimizer, torch.optim.Adam) and opt.meta_optimizer.state
-    assert not opt.inner.state
+    assert not any(opt.inner.state.values())
 
 
 def test_resume_mid_iteration_is_bit_identical():

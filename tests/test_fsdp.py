@@ -23,6 +23,7 @@ from torch.distributed.checkpoint.state_dict import (
 
 from reptile_opt import FirstOrderMAML, GradientAccumulation, ReptileOptimizer
 
+from .helpers import wrapper_header
 from .test_distributed import WORLD, spawn
 
 STEPS, BATCH = 6, 3
@@ -155,7 +156,7 @@ def dcp_worker(rank, out_dir):
         train(net, opt, scheduler, steps[:3], rank)
         state = {"model": get_model_state_dict(net), "optim": get_optimizer_state_dict(net, opt)}
         dcp.save(state, checkpoint_id=f"{out_dir}/{kind}")
-        counters = opt.state_dict()["param_groups"][0]["reptile_opt"]
+        counters = wrapper_header(opt.state_dict())
         train(net, opt, scheduler, steps[3:STEPS], rank)
         straight = full(net.parameters())
 
@@ -168,7 +169,7 @@ def dcp_worker(rank, out_dir):
         fresh_scheduler.load_state_dict(scheduler.state_dict() | {"last_epoch": 3, "_step_count": 4})
         for group in fresh_opt.param_groups:  # the schedule's lr at step 3, as the checkpoint holds it
             group["lr"] = scheduler.base_lrs[0] * 0.5 ** (3 // 2)
-        restored = fresh_opt.state_dict()["param_groups"][0]["reptile_opt"]
+        restored = wrapper_header(fresh_opt.state_dict())
         train(fresh, fresh_opt, fresh_scheduler, steps[3:STEPS], rank)
         resumed = full(fresh.parameters())
         torch.save({"straight": straight, "resumed": resumed, "counters": (counters, restored)},
@@ -195,7 +196,7 @@ def test_dcp_saves_and_restores_every_wrapper_mid_iteration(tmp_path):
         reference = model()
         reference_opt, reference_scheduler = build(kind, "adamw", reference)
         train(reference, reference_opt, reference_scheduler, batches()[:3])
-        assert opt.state_dict()["param_groups"][0]["reptile_opt"]["skipped_steps"] == 0
+        assert wrapper_header(opt.state_dict())["skipped_steps"] == 0
         for a, b in zip(net.parameters(), reference.parameters(), strict=True):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
         if kind == "reptile":

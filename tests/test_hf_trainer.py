@@ -152,11 +152,15 @@ def val_loss(weights):
 
 
 def checkpoint(folder, model_factory=Regressor, optimizer_factory=make_optimizer):
-    """A checkpoint's model.safetensors and the meta weights its optimizer.pt holds, in parameter
-    order, and the optimizer loaded from it (its counters)."""
+    """A checkpoint's model.safetensors and the meta weights of the model and optimizer resumed
+    from it (between meta-iterations the meta weights are the model's), in parameter order, and
+    the optimizer loaded from it (its counters)."""
     model = model_factory()
     saved = safetensors.torch.load_file(folder / "model.safetensors")
     opt = optimizer_factory(model)
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            param.copy_(saved[name])
     opt.load_state_dict(torch.load(folder / "optimizer.pt", weights_only=True))
     return [saved[name] for name, _ in model.named_parameters()], list(opt.meta_parameters()), opt
 

@@ -142,7 +142,7 @@ def test_lightning_resume_from_a_mid_iteration_checkpoint(tmp_path):
     trainer(tmp_path, max_epochs=1, callbacks=[checkpoint]).fit(interrupted)
     [path] = sorted((tmp_path / "ckpt").glob("*.ckpt"))
     saved = torch.load(path, weights_only=True)["optimizer_states"][0]
-    assert saved["param_groups"][0]["reptile_opt"]["steps_in_iteration"] == 1  # the wrapper's entries
+    assert saved["param_groups"][0]["reptile"]["steps_in_iteration"] == 1  # the wrapper's entries
 
     resumed = AutomaticModule(mode="fresh")
     with torch.no_grad():  # the checkpoint, not these weights, must decide the result

@@ -57,14 +57,14 @@ def test_continuation_is_bit_identical(meta_optimizer, foreach):
     runs = []
     for evaluate_at in ((), (0, 1, 2, 3, 5, 6, 9)):  # mid-iteration and at its boundaries
         model = bn_model()
-        opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 3, 0.5,
+        opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 3,
                                meta_optimizer=meta_optimizer, foreach=foreach)
         train(model, opt, batches(4), 3, evaluate_at, evaluate_meta)
         runs.append((snapshot(model, opt), opt.state_dict()))
     (plain, plain_sd), (swapped, swapped_sd) = runs
     assert identical(plain[0], swapped[0]) and identical(plain[1], swapped[1])
     assert identical(list(plain_sd["state"][0].values()), list(swapped_sd["state"][0].values()))
-    assert plain_sd["param_groups"][0]["reptile_opt"] == swapped_sd["param_groups"][0]["reptile_opt"]
+    assert plain_sd["param_groups"][0]["reptile"] == swapped_sd["param_groups"][0]["reptile"]
 
 
 def test_the_block_sees_the_meta_weights_and_the_explored_buffers():

@@ -12,7 +12,7 @@ import torch
 import reptile_opt
 from reptile_opt import GradientAccumulation, NonFiniteError, ReptileOptimizer
 
-from .helpers import batch, small_model
+from .helpers import batch, small_model, wrapper_header
 
 mse = torch.nn.functional.mse_loss
 
@@ -67,7 +67,7 @@ def test_only_the_non_finite_inner_state_is_dropped():
     healthy = opt.state[kept]["exp_avg"].clone()
     with pytest.raises(NonFiniteError):
         poisoned_step(model, opt, only=model[0].weight)
-    assert torch.isfinite(opt.state[model[0].weight]["exp_avg"]).all()  # made finite, dropped at the next step
+    assert opt.state[model[0].weight] == {}  # dropped: its Adam starts afresh
     assert kept in opt.state and torch.isfinite(opt.state[kept]["exp_avg"]).all()
     assert not torch.equal(opt.state[kept]["exp_avg"], healthy)  # it took the second step's moment
     train(model, opt, 1, seed=5)
@@ -187,13 +187,13 @@ def test_a_pending_non_finite_loss_survives_a_checkpoint(tmp_path):
 @pytest.mark.parametrize("meta", [None, functools.partial(torch.optim.Adam, lr=0.01)])
 def test_model_double_before_the_first_step_matches_a_double_model(meta):
     model = small_model()
-    opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 2, 0.5, meta_optimizer=meta)
+    opt = ReptileOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), 2, meta_optimizer=meta)
     model.double()
     train(model, opt, 4)
     assert all(s.dtype == torch.float64 for s in opt.meta_parameters())
 
     reference = small_model().double()
-    ref_opt = ReptileOptimizer(torch.optim.SGD(reference.parameters(), lr=0.1), 2, 0.5,
+    ref_opt = ReptileOptimizer(torch.optim.SGD(reference.parameters(), lr=0.1), 2,
                                meta_optimizer=meta)
     train(reference, ref_opt, 4)
     assert same(model.parameters(), reference.parameters())
@@ -211,7 +211,7 @@ def test_model_double_after_meta_steps_moves_the_meta_optimizer_state_too():
         state = opt.meta_optimizer.state[s]
         assert s.dtype == state["exp_avg"].dtype == state["exp_avg_sq"].dtype == torch.float64
     sd = opt.state_dict()
-    assert all(entry["reptile_opt.meta_weight"].dtype == torch.float64 for entry in sd["state"].values())
+    assert all(entry["reptile.meta_weight"].dtype == torch.float64 for entry in sd["state"].values())
 
 
 # --- groups added to the inner optimizer -----------------------------------------------------
@@ -240,7 +240,7 @@ def test_a_parameter_slipped_into_an_existing_group_is_refused():
 
 def trained(inner_steps=3, steps=4, meta=None, inner=torch.optim.SGD):
     model = small_model()
-    opt = ReptileOptimizer(inner(model.parameters(), lr=0.01), inner_steps, 0.5, meta_optimizer=meta)
+    opt = ReptileOptimizer(inner(model.parameters(), lr=0.01), inner_steps, meta_optimizer=meta)
     train(model, opt, steps)
     return model, opt
 
@@ -255,21 +255,23 @@ def test_a_checkpoint_of_another_inner_steps_is_refused():
 
 
 def header(state_dict):
-    """The wrapper's own entries of a state_dict (docs: the wrapper contract)."""
-    return state_dict["param_groups"][0]["reptile_opt"]
+    """The wrapper's own entries of a one-group state_dict (docs: the wrapper contract)."""
+    assert len(state_dict["param_groups"]) == 1
+    return wrapper_header(state_dict)
 
 
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda sd: header(sd).update(steps_in_iteration=3), "steps_in_iteration 3 must be below inner_steps 3"),
+        (lambda sd: header(sd).update(steps_in_iteration=3),
+         r"steps_in_iteration 3 must be at most 2 \(inner_steps 3\)"),
         (lambda sd: header(sd).update(inner_steps=1), "inner_steps 1, but this optimizer's is 3"),
         (lambda sd: header(sd).update(meta_step_count=-1), "meta_step_count -1"),
         (lambda sd: header(sd).update(inner_step_count=0), "exceeds inner_step_count 0"),
         (lambda sd: header(sd).update(skipped_steps=1.5), "skipped_steps 1.5"),
         (lambda sd: header(sd).update(inner_steps=0), "inner_steps 0"),
-        (lambda sd: sd["state"][1]["reptile_opt.meta_weight"].fill_(float("nan")), "meta_weight values are not all"),
-        (lambda sd: sd["state"][1].pop("reptile_opt.meta_weight"), "a meta_weight of shape NoneType"),
+        (lambda sd: sd["state"][1]["reptile.meta_weight"].fill_(float("nan")), "meta_weight values are not all"),
+        (lambda sd: sd["state"][1].pop("reptile.meta_weight"), "a meta_weight of shape NoneType"),
         (lambda sd: header(sd).update(losses_finite="yes"), "losses_finite"),
     ],
 )
@@ -296,10 +298,10 @@ def test_a_meta_optimizer_state_of_another_kind_is_refused():
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda sd: header(sd).pop("version"), "version None; this reptile_opt reads version 1"),
-    (lambda sd: header(sd).update(version=2), "version 2"),
+    (lambda sd: header(sd).pop("version"), "version None; this reptile_opt reads version 2"),
+    (lambda sd: header(sd).update(version=3), "version 3"),
     (lambda sd: header(sd).pop("kind"), "no 'kind'"),
-    (lambda sd: sd["param_groups"][0].pop("reptile_opt"), "no 'kind'"),
+    (lambda sd: sd["param_groups"][0].pop("reptile"), "no header"),
     (lambda sd: header(sd).update(kind="GradientAccumulation"), "kind: it is a GradientAccumulation's"),
     (lambda sd: header(sd).pop("skipped_steps"), r"missing keys \['skipped_steps'\]"),
 ])
@@ -330,7 +332,7 @@ def test_numpy_and_tensor_numbers_are_accepted(meta_lr):
 
 
 @pytest.mark.parametrize("meta_lr, shown", [("0.5", "'0.5'"), (torch.ones(2), r"tensor\(\[1\., 1\.\]\)"),
-                                            (None, "None"), (True, "True")])
+                                            (True, "True")])
 def test_other_meta_lrs_are_a_type_error_showing_the_repr(meta_lr, shown):
     with pytest.raises(TypeError, match=f"Invalid meta_lr: {shown}"):
         ReptileOptimizer(torch.optim.SGD(small_model().parameters(), lr=0.1), 2, meta_lr)

@@ -208,7 +208,7 @@ def test_reset_inner_state_clears_the_inner_optimizer_at_each_meta_step():
     train(model, opt, 1)
     assert len(opt.inner.state) == 4
     train(model, opt, 1)
-    assert len(opt.inner.state) == 0
+    assert not any(opt.inner.state.values())  # every entry empty: a fresh Adam
 
 
 # --- non-finite values ---------------------------------------------------------------------
@@ -261,14 +261,13 @@ def test_fp16_norm_overflow_is_not_mistaken_for_a_non_finite_weight():
 @pytest.mark.parametrize("meta", [None, functools.partial(torch.optim.Adam, lr=0.01)])
 def test_state_dict_round_trip_in_process(tmp_path, meta):
     model = small_model()
-    opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 3, 0.5, meta_optimizer=meta)
+    opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 3, meta_optimizer=meta)
     train(model, opt, 4)
     path = tmp_path / "opt.pt"
     torch.save({"model": model.state_dict(), "opt": opt.state_dict()}, path)
 
     clone = small_model(seed=5)
-    clone_opt = ReptileOptimizer(torch.optim.Adam(clone.parameters(), lr=0.01), 3, 0.5,
-                                 meta_optimizer=meta)
+    clone_opt = ReptileOptimizer(torch.optim.Adam(clone.parameters(), lr=0.01), 3, meta_optimizer=meta)
     ckpt = torch.load(path, weights_only=True)
     clone.load_state_dict(ckpt["model"])
     clone_opt.load_state_dict(ckpt["opt"])
@@ -297,7 +296,7 @@ RESUME_SCRIPT = textwrap.dedent(
     from reptile_opt import ReptileOptimizer
     torch.manual_seed(0)
     model = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1))
-    opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 4, 0.5,
+    opt = ReptileOptimizer(torch.optim.Adam(model.parameters(), lr=0.01), 4,
                            meta_optimizer=functools.partial(torch.optim.SGD, lr=0.5, momentum=0.9))
     mode, path, start, stop = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     if mode == "resume":
@@ -327,7 +326,7 @@ def test_resume_in_a_fresh_process_mid_iteration_is_bit_exact(tmp_path):
     for key, value in straight["model"].items():
         assert torch.equal(value, resumed["model"][key]), key
     for key, entry in straight["opt"]["state"].items():
-        assert torch.equal(entry["reptile_opt.meta_weight"], resumed["opt"]["state"][key]["reptile_opt.meta_weight"])
+        assert torch.equal(entry["reptile.meta_weight"], resumed["opt"]["state"][key]["reptile.meta_weight"])
 
 
 def test_closure_based_inner_optimizer_lbfgs():

@@ -23,7 +23,8 @@ common = dict(
 def reptile_run(params, name, lr, steps, meta_lr, iterations=1, **kwargs):
     targets = targets_for(params)
     params = clone_params(params)
-    opt = ReptileOptimizer(rst.make_inner_optimizer(name, params, lr), steps, meta_lr, **kwargs)
+    opt = ReptileOptimizer(rst.make_inner_optimizer(name, params, lr), steps,
+                           None if "meta_optimizer" in kwargs else meta_lr, **kwargs)
     for _ in range(iterations * steps):
         inner_step(opt, params, targets)
     return [p.detach() for p in params], opt

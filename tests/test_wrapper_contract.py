@@ -18,6 +18,8 @@ from hypothesis import strategies as st
 
 from reptile_opt import FirstOrderMAML, GradientAccumulation, NonFiniteError, ReptileOptimizer, StepOutcome
 
+from .helpers import edit_wrapper_header, wrapper_header
+
 KINDS = ("reptile", "accumulation", "fomaml")
 
 
@@ -129,17 +131,13 @@ def test_an_added_param_group_is_trained(kind):
     assert all(moved)
 
 
-def header(state_dict: dict) -> dict:
-    """The wrapper's own entries: the first param group's "reptile_opt" (docs: the wrapper contract)."""
-    return state_dict["param_groups"][0]["reptile_opt"]
+header = wrapper_header
 
 
 def edited(state_dict: dict, drop: str | None = None, **changes) -> dict:
     """A deep copy of ``state_dict`` with its header changed (or one of its keys dropped)."""
     state_dict = copy.deepcopy(state_dict)
-    header(state_dict).update(changes)
-    if drop is not None:
-        del header(state_dict)[drop]
+    edit_wrapper_header(state_dict, drop, **changes)
     return state_dict
 
 
@@ -161,7 +159,7 @@ def test_a_foreign_or_mismatched_state_dict_is_refused_in_one_line_before_anythi
         (wrap(kind, torch.nn.Linear(3, 2)).state_dict(), "param_shapes"),
         (wrap(kind, bn_model(), inner="adamw").state_dict(), "inner_type AdamW"),
         (edited(saved, drop="skipped_steps"), "missing keys"),
-        (torch.optim.SGD(model.parameters(), lr=0.1).state_dict(), "no 'kind'"),
+        (torch.optim.SGD(model.parameters(), lr=0.1).state_dict(), "no header"),
         ({"inner": {}}, "not an optimizer state_dict"),
     ]
     for bad, message in edits:
@@ -185,9 +183,11 @@ def test_the_state_dict_is_laid_out_as_torch_optims():
     saved = opt.state_dict()
     assert set(saved) == {"state", "param_groups"}
     entry = saved["state"][0]
-    assert {"exp_avg", "exp_avg_sq", "step", "reptile_opt.meta_weight"} <= set(entry)
-    assert header(saved)["kind"] == "ReptileOptimizer" and header(saved)["version"] == 1
-    assert "lr" in saved["param_groups"][0]["reptile_opt.meta_group"]
+    assert {"exp_avg", "exp_avg_sq", "step", "reptile.meta_weight"} <= set(entry)
+    assert header(saved)["kind"] == "ReptileOptimizer" and header(saved)["version"] == 2
+    assert all(group["reptile"] == header(saved) for group in saved["param_groups"])
+    assert "lr" in saved["param_groups"][0]["reptile.meta_group"]
+    assert not [v for g in saved["param_groups"] for v in g.values() if isinstance(v, torch.Tensor)]
     by_name = copy.deepcopy(saved)  # DCP keys parameters by name: loading maps them by position
     names = [n for n, _ in model.named_parameters()]
     by_name["state"] = {names[k]: v for k, v in by_name["state"].items()}
