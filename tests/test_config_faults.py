@@ -82,13 +82,21 @@ def test_the_options_of_a_real_dataset_are_checked_against_its_loader(capsys):
 @pytest.mark.parametrize("args, message", [
     ("{depth:2}", "'depth:2'"),  # YAML: the key "depth:2" with no value, which timm drops
     ("{depth: null}", "null"),
-    ("{img_size: [64, 64]}", "img_size"),
+    ("{img_size: [64, 64]}", "img_size: data.size sets it"),
+    ("{num_classes: 10}", "num_classes: model.decoder=dpt"),
+    ("{depthh: 2}", "key 'depthh': test_vit (timm VisionTransformer) takes no such argument; did you mean 'depth'?"),
     ("{depth: 0}", "Invalid model.encoder_args.depth: 0"),
 ])
 def test_encoder_args_timm_would_drop_or_replace_are_refused(capsys, args, message):
     status, line = shown(capsys, "supervised", "model.decoder=dpt", "model.encoder=test_vit",
                          f"model.encoder_args={args}")
     assert status == 2 and "model.encoder_args" in line and message in line
+
+
+def test_encoder_args_the_encoder_takes_are_accepted():
+    config = create_recipe("supervised", **{"model.decoder": "dpt", "model.encoder": "test_vit",
+                                            "model.encoder_args": {"depth": 2, "drop_path_rate": 0.1}}).config
+    assert config.model.encoder_args == {"depth": 2, "drop_path_rate": 0.1}
 
 
 def test_a_run_config_with_another_encoder_derives_that_encoders_values(tmp_path):

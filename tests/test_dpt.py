@@ -143,9 +143,8 @@ def test_the_config_builds_dpt_and_checks_its_keys():
     assert model.encoder.patch_embed.grid_size == (2, 2)  # img_size = data.size
     with pytest.raises(ConfigError, match=r"Invalid model.decoder: 'dtp' \(valid: monodepth2, dpt\)"):
         create_recipe("meta_init", overrides={**TINY, "model.decoder": "dtp"})
-    config = create_recipe("meta_init", overrides={**TINY, **DPT, "model.encoder_args": {"depthh": 2}}).config
-    with pytest.raises(ConfigError, match="model: model.decoder=dpt cannot build 'test_vit'"):
-        build_model(config)
+    with pytest.raises(ConfigError, match="key 'depthh': test_vit .* takes no such argument; did you mean 'depth'"):
+        create_recipe("meta_init", overrides={**TINY, **DPT, "model.encoder_args": {"depthh": 2}})
 
 
 def test_a_cnn_with_dpt_or_a_bad_size_is_one_line(tmp_path, capsys):

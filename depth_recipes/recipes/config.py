@@ -251,9 +251,44 @@ def _check_device(name: str) -> None:
 _COUNTED_ENCODER_ARGS = ("depth", "num_heads", "embed_dim", "patch_size")
 
 
-def _check_encoder_args(args: Mapping[str, Any]) -> None:
-    """``model.encoder_args`` that timm would apply as given: keys that are argument names, values
-    given (timm drops null ones), no ``img_size`` (``data.size`` sets it), counts of at least one."""
+# The timm modules of the ViTs the DPT head takes, and the class their entrypoints build (the
+# hybrid and DeiT ones: VisionTransformer with another patch embedding, or a subclass taking its
+# arguments); other modules' models are checked when they are built.
+_VIT = ("timm.models.vision_transformer", "VisionTransformer")
+_VIT_CLASSES = {"timm.models.vision_transformer": _VIT, "timm.models.vision_transformer_hybrid": _VIT,
+                "timm.models.deit": _VIT, "timm.models.eva": ("timm.models.eva", "Eva")}
+# timm.create_model's own keyword arguments, which do not reach the class.
+_CREATE_MODEL_ARGS = {"pretrained_cfg", "pretrained_cfg_overlay", "checkpoint_path", "cache_dir", "pretrained_strict",
+                      "scriptable", "exportable", "no_jit"}
+# What the DPT head sets itself (depth_recipes/dpt.py).
+_DPT_SET = {"img_size": "data.size", "num_classes": "model.decoder=dpt (a head of its own)",
+            "dynamic_img_size": "model.decoder=dpt (test images at their own size)",
+            "init_values": "model.layer_scale_init"}
+
+
+def _encoder_arguments(encoder: str) -> tuple[str, set[str]] | None:
+    """(the class, its keyword arguments) of the timm ViT ``encoder`` names, None where it is not
+    one of `_VIT_CLASSES`' (building it then says what it takes)."""
+    import importlib
+    import inspect
+
+    import timm
+
+    if not timm.is_model(encoder):
+        return None
+    module = timm.models.model_entrypoint(encoder).__module__
+    if module not in _VIT_CLASSES:
+        return None
+    where, name = _VIT_CLASSES[module]
+    parameters = inspect.signature(getattr(importlib.import_module(where), name).__init__).parameters.values()
+    keywords = {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"self"}
+    return name, keywords | _CREATE_MODEL_ARGS
+
+
+def _check_encoder_args(args: Mapping[str, Any], encoder: str) -> None:
+    """``model.encoder_args`` that timm would apply as given: keys that are arguments of the
+    encoder's class, values given (timm drops null ones), none the DPT head sets itself
+    (``img_size``: ``data.size``), counts of at least one."""
     for key, value in args.items():
         if not str(key).isidentifier():
             hint = ""
@@ -264,11 +299,19 @@ def _check_encoder_args(args: Mapping[str, Any]) -> None:
         if value is None:
             raise ConfigError(f"Invalid model.encoder_args.{key}: null (timm drops null arguments, so it would not "
                               "apply; give it a value or leave it out)")
-        if key == "img_size":
-            raise ConfigError("Invalid model.encoder_args.img_size: the encoder is built for data.size; set "
-                              "data.size instead")
+        if key in _DPT_SET:
+            raise ConfigError(f"Invalid model.encoder_args.{key}: {_DPT_SET[key]} sets it; leave it out")
         if key in _COUNTED_ENCODER_ARGS and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
             raise ConfigError(f"Invalid model.encoder_args.{key}: {value!r} (a count: an integer ≥ 1)")
+    known = _encoder_arguments(encoder) if args else None
+    if known is not None:
+        name, keywords = known
+        for key in args:
+            if key not in keywords:
+                close = difflib.get_close_matches(str(key), sorted(keywords), n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ConfigError(f"Invalid model.encoder_args key {key!r}: {encoder} (timm {name}) takes no such "
+                                  f"argument{hint}")
 
 
 def _check_model(model: ModelConfig) -> None:
@@ -279,7 +322,7 @@ def _check_model(model: ModelConfig) -> None:
                               "is set")
         if model.encoder_args and model.decoder != "dpt":
             raise ConfigError("Invalid model.encoder_args: they apply to model.decoder=dpt (timm ViTs)")
-        _check_encoder_args(model.encoder_args)
+        _check_encoder_args(model.encoder_args, model.encoder)
         return
     module, colon, function = model.factory.partition(":")
     if not colon or not module.strip() or not all(part.isidentifier() for part in function.split(".")):
