@@ -20,13 +20,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from .._checks import check_bool, check_choice, check_count, check_rate
-from .reptile import (
-    RANDOMNESS,
-    check_model_and_loss,
-    check_no_training_batchnorm,
-    check_tasks,
-    checked_loss,
-)
+from ._checks import RANDOMNESS, check_model_and_loss, check_no_training_batchnorm, check_tasks, checked_loss
 
 __all__ = ["MAML", "AUTO_CHUNK_BYTES"]
 
