@@ -119,3 +119,20 @@ def test_the_tiny_config_still_resolves():
     with pytest.raises(ConfigError):
         create_recipe("supervised", overrides={**TINY, "data.size": [4, 32]})
     json.dumps(TINY)
+
+
+def test_maml_with_a_batch_it_cannot_halve_is_refused_at_show(capsys):
+    status, line = shown(capsys, "maml", "meta.batch_size=1")
+    assert status == 2 and "Invalid meta.batch_size: 1 (maml splits each batch into a support and a query half" in line
+
+
+@pytest.mark.parametrize("recipe, overrides, key", [
+    ("supervised", {"train.batch_size": 1}, "train.batch_size=1 at data.size=[32, 32]"),
+    ("maml", {"meta.batch_size": 3}, "meta.batch_size=3 (maml trains on its support and query halves)"),
+])
+def test_a_batch_that_leaves_batchnorm_one_value_is_named(tmp_path, capsys, recipe, overrides, key):
+    args = [f"{k}={json.dumps(v)}" for k, v in {**TINY, "data.train_limit": 8, "data.test_limit": 2,
+                                                  **overrides}.items()]
+    assert main(["run", recipe, "--out", str(tmp_path / "run"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and key in err[0] and "gives BatchNorm a single value per channel" in err[0], err

@@ -10,7 +10,7 @@ differ only in the direction they take.
 
 from __future__ import annotations
 
-from .config import RecipeConfig
+from .config import ConfigError, RecipeConfig
 from .registry import register_recipe
 from .stage import Stage
 
@@ -20,5 +20,8 @@ from .stage import Stage
 @register_recipe("maml", "first-order MAML prior learning (support/query halves of each batch), then DSL",
                  unused=("meta.mode", "meta.augment", "meta.discard_bn_stats"))
 def maml(config: RecipeConfig) -> list[Stage]:
+    if config.meta.batch_size < 2:
+        raise ConfigError(f"Invalid meta.batch_size: {config.meta.batch_size} (maml splits each batch into a support "
+                          "and a query half: at least 2)")
     return [Stage("meta", "fomaml", config.meta.epochs, config.meta),
             Stage("supervised", "supervised", config.train.epochs, config.train, evaluated=True)]

@@ -95,6 +95,7 @@ def create_recipe(name: str, *, config_file: str | Path | None = None,
     given = {**parse_overrides(overrides), **dotted}
     config = build_config(name, entry.defaults, given, config_file)
     _refuse_unused(name, entry.unused, config, given, config_file)
+    entry.build(config)  # the stages: a recipe's own refusals (maml's batch halves) at show as at run
     return Recipe(name, config)
 
 

@@ -15,7 +15,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
@@ -95,6 +95,21 @@ def model_key(config: RecipeConfig) -> str:
     if config.model.factory is not None:
         return f"model.factory={config.model.factory}"
     return f"model.encoder={config.model.encoder}" + (" (model.decoder=dpt)" if config.model.decoder == "dpt" else "")
+
+
+def _batch_errors_named(updates: Iterator[dict], stage: Stage, config: RecipeConfig) -> Iterator[dict]:
+    """A stage's updates, BatchNorm's refusal of a single value per channel (a batch of one image
+    that reaches a 1 × 1 feature map) turned into a ConfigError naming the batch size."""
+    try:
+        yield from updates
+    except ValueError as error:
+        if "Expected more than 1 value per channel when training" not in str(error):
+            raise
+        section = stage.section
+        halves = " (maml trains on its support and query halves)" if stage.kind == "fomaml" else ""
+        raise ConfigError(f"Stage {stage.name}: {section}.batch_size={stage.batch_size}{halves} at data.size="
+                          f"{list(config.data.size)} gives BatchNorm a single value per channel (one image reaches a "
+                          f"1 × 1 feature map); raise {section}.batch_size or data.size") from error
 
 
 def _position(stage: int, epoch: int = 0, update: int = 0, step: int = 0) -> dict[str, int]:
@@ -342,7 +357,8 @@ class Trainer:
             loader = self.loader(dataset, index, epoch, start * stage.batches_per_update,
                                  updates_per_epoch * stage.batches_per_update)
             # A row per update attempt, skipped ones included: the position counts batches consumed.
-            for update, row in enumerate(runner.updates(net, loader), start + 1):
+            for update, row in enumerate(_batch_errors_named(runner.updates(net, loader), stage, self.config),
+                                         start + 1):
                 runner.end_update()
                 if compiling:
                     logger.info("%s: model.compile: the first update of stage %s took %.1f s, compiling included",
