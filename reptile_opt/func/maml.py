@@ -24,8 +24,6 @@ from ._checks import RANDOMNESS, check_model_and_loss, check_no_training_batchno
 
 __all__ = ["MAML", "AUTO_CHUNK_BYTES"]
 
-# chunk_size="auto" vectorises as many tasks as keep their adapted weights, one copy per inner
-# step and one for the query pass, within this many bytes (activations not counted).
 AUTO_CHUNK_BYTES = 64 * 2**20
 """`chunk_size="auto"` vectorises as many tasks as keep their adapted weights (one copy per inner step
 and one for the query pass) within this many bytes; activations are not counted."""
