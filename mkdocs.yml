@@ -106,4 +106,9 @@ nav:
       - reptile_opt.func: api/func.md
       - reptile_opt.testing: api/testing.md
       - depth_recipes: api/depth_recipes.md
-      - depth_recipes.recipes, training, ablate: api/recipes.md
+      - depth_recipes.data: api/data.md
+      - depth_recipes.recipes, pipeline, protocols: api/recipes.md
+      - depth_recipes.ablate, stats, gates: api/ablate.md
+      - depth_recipes.nerf: api/nerf.md
+      - depth_recipes.standin: api/standin.md
+      - Internals: api/internals.md
