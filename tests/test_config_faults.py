@@ -136,3 +136,21 @@ def test_a_batch_that_leaves_batchnorm_one_value_is_named(tmp_path, capsys, reci
     assert main(["run", recipe, "--out", str(tmp_path / "run"), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and key in err[0] and "gives BatchNorm a single value per channel" in err[0], err
+
+
+@pytest.mark.parametrize("text, message", [
+    ("model:\n  encoder: resnet18\n  encoder: resnet34\n",
+     "found duplicate key encoder at line 3, column 3 (while constructing a mapping from line 2)"),
+    ("model:\n  encoder: [resnet18\ndata:\n  size: 3\n",
+     "did not find expected ',' or ']' at line 3, column 5 (while parsing a flow sequence from line 2)"),
+])
+def test_a_yaml_error_names_the_problem_and_its_line(tmp_path, capsys, text, message):
+    (tmp_path / "config.yaml").write_text(text)
+    status, line = shown(capsys, "supervised", "--config", str(tmp_path / "config.yaml"))
+    assert status == 2 and line.endswith(f"Could not parse {tmp_path / 'config.yaml'}: {message}")
+
+
+def test_an_override_mapping_without_spaces_says_yaml_needs_them(capsys):
+    status, line = shown(capsys, "supervised", "data.options={synthetic/replica:{environments:3}}")
+    assert status == 2 and "found unexpected ':' at line 1, column 19" in line
+    assert "YAML needs a space after each ':' of a mapping: {a: 1}" in line

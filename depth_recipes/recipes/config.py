@@ -85,7 +85,9 @@ def parse_overrides(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, A
         except Exception as error:  # OmegaConf's errors and YAML's scanner errors
             hint = " (quote the whole key=value: the shell splits values at spaces)" if " " not in item and \
                 any(c in item for c in "[{") else ""
-            raise ConfigError(f"Invalid override {item!r}: {str(error).splitlines()[0]}{hint}") from None
+            if "unexpected ':'" in _yaml_problem(error):  # {a:1}: YAML reads a key only before ': '
+                hint = " (YAML needs a space after each ':' of a mapping: {a: 1}; quote the whole key=value)"
+            raise ConfigError(f"Invalid override {item!r}: {_yaml_problem(error)}{hint}") from None
         parsed.update(flatten_overrides(tree))
     return parsed
 
@@ -434,6 +436,22 @@ def build_config(recipe: str, defaults: Mapping[str, Any] | None = None,
     return derived
 
 
+def _yaml_problem(error: BaseException) -> str:
+    """A YAML error in one line: the problem and its line and column, then what the parser was
+    reading and from where (a duplicate key: the key, its line, the mapping's line)."""
+    import yaml
+
+    if isinstance(error, yaml.MarkedYAMLError) and error.problem:
+        mark, context = error.problem_mark, error.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        reading = ""
+        if error.context:
+            reading = f" ({error.context}" + (f" from line {context.line + 1}" if context is not None else "") + ")"
+        return f"{error.problem}{where}{reading}"
+    lines = str(error).splitlines()
+    return lines[0] if lines else type(error).__name__
+
+
 def load_yaml_overrides(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
@@ -441,7 +459,7 @@ def load_yaml_overrides(path: str | Path) -> dict[str, Any]:
     try:
         loaded = OmegaConf.load(path)
     except Exception as error:
-        raise ConfigError(f"Could not parse {path}: {str(error).splitlines()[0]}") from None
+        raise ConfigError(f"Could not parse {path}: {_yaml_problem(error)}") from None
     if not isinstance(OmegaConf.to_container(loaded), dict):
         raise ConfigError(f"{path} must hold a mapping of config keys")
     return flatten_overrides(OmegaConf.to_container(loaded))
@@ -474,7 +492,7 @@ def config_from_yaml(text: str, where: str) -> RecipeConfig:
     try:
         tree = OmegaConf.to_container(OmegaConf.create(text))
     except Exception as error:
-        raise ConfigError(f"Could not parse the config in {where}: {str(error).splitlines()[0]}") from None
+        raise ConfigError(f"Could not parse the config in {where}: {_yaml_problem(error)}") from None
     if not isinstance(tree, dict):
         raise ConfigError(f"The config in {where} is not a mapping of config keys")
     return _saved_config(flatten_overrides(tree), where)
