@@ -252,3 +252,23 @@ def test_eval_and_export_refuse_weights_that_fail_their_digest(finished, tmp_pat
         err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("note: ")]
         assert len(err) == 1 and "model.safetensors is damaged" in err[0], err
     assert not (tmp_path / "p.ply").exists()
+
+
+def test_a_read_only_folder_without_config_yaml_names_config_yaml(finished, tmp_path, monkeypatch, capsys):
+    """eval of a folder whose config.yaml is gone, in a folder it cannot write: the error names
+    config.yaml and the fix, not the temporary file of the write that failed."""
+    import depth_recipes.training.run_folder as run_folder
+
+    out = tmp_path / "run"
+    shutil.copytree(finished.path, out)
+    (out / "config.yaml").unlink()
+
+    def read_only(path, text):  # what a write into a read-only folder raises (root ignores chmod)
+        raise PermissionError(13, "Permission denied", str(out / ".config.yaml.x1y2.tmp"))
+
+    monkeypatch.setattr(run_folder, "atomic_write_text", read_only)
+    assert main(["eval", str(out), "--data", "synthetic/va"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ".tmp" not in err[0], err
+    assert f"{out / 'config.yaml'} is missing and cannot be put back from model.safetensors (Permission denied)" \
+        in err[0]

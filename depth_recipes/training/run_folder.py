@@ -469,7 +469,12 @@ class RunFolder:
             text = self.stored_config(source) if source.is_file() else None
             if text is not None:
                 config_from_yaml(text, str(source))  # a config that parses, or an error naming the file
-                atomic_write_text(self.config, text)
+                try:
+                    atomic_write_text(self.config, text)
+                except OSError as error:  # a read-only folder: name config.yaml, not the temporary file
+                    raise RunFolderError(f"{self.config} is missing and cannot be put back from {source.name} "
+                                         f"({error.strerror or error}): make {self.path} writable, or copy the "
+                                         "folder somewhere writable") from error
                 logger.warning("restored %s from %s (the config stored with the run)", self.config, source.name)
                 return source
         raise RunFolderError(f"{self.config} is missing and neither {self.weights.name} nor {self.checkpoint.name} "
