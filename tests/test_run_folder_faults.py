@@ -272,3 +272,16 @@ def test_a_read_only_folder_without_config_yaml_names_config_yaml(finished, tmp_
     assert len(err) == 1 and ".tmp" not in err[0], err
     assert f"{out / 'config.yaml'} is missing and cannot be put back from model.safetensors (Permission denied)" \
         in err[0]
+
+
+def test_a_null_metric_in_results_json_is_named_not_a_traceback(finished, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(finished.path, out)
+    results = json.loads((out / "results.json").read_text())
+    results["synthetic/va"]["abs_rel"] = None
+    (out / "results.json").write_text(json.dumps(results))
+    args = [f"{k}={json.dumps(v)}" for k, v in {**SMALL, "keep_checkpoint": False}.items()]
+    assert main(["run", "supervised", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith(f"{out / 'results.json'}: synthetic/va.abs_rel is null, which a run never writes (its "
+                            "metrics are finite): it was edited or damaged"), err

@@ -491,8 +491,9 @@ class RunFolder:
         atomic_write_text(self.results, json.dumps(finite_or_null(results), indent=2, allow_nan=False))
 
     def read_results(self) -> dict[str, dict[str, float]]:
-        """results.json as ``write_results`` writes it: test set → metric → a finite number (null,
-        or a string such as the protocol's name), else DamagedFileError naming the file and the field."""
+        """results.json as ``write_results`` writes it: test set → metric → a finite number (or a
+        string such as the protocol's name), else DamagedFileError naming the file and the field (a
+        null too: a run's metrics are finite, so a null was edited in)."""
 
         def refuse(constant: str) -> None:  # write_results never writes NaN or Infinity
             raise DamagedFileError(f"{self.results} holds {constant}, which write_results never writes: it was "
@@ -509,7 +510,10 @@ class RunFolder:
                 raise DamagedFileError(f"{self.results}: {test} does not hold a mapping of metrics")
             for name, value in metrics.items():
                 number = isinstance(value, (int, float)) and not isinstance(value, bool)
-                if not (value is None or isinstance(value, str) or (number and math.isfinite(value))):
+                if value is None:
+                    raise DamagedFileError(f"{self.results}: {test}.{name} is null, which a run never writes (its "
+                                           "metrics are finite): it was edited or damaged")
+                if not (isinstance(value, str) or (number and math.isfinite(value))):
                     raise DamagedFileError(f"{self.results}: {test}.{name} is {value!r}, not a finite number")
         return results
 
