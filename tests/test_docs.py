@@ -164,3 +164,33 @@ def test_a_gallery_output_compares_numbers_aside():
     shown = shape(["plain    trained in  75.2s", "m=+1.0%, s=24.3%, n_plug=>200 "])
     assert shown == shape(["plain    trained in 175.2s", "m=-1.5%, s=4.3%, n_plug=>3"])
     assert shown == ["plain trained in #s", "m=#%, s=#%, n_plug=>#"]
+
+
+REPRODUCE = ROOT / "docs" / "howto" / "reproduce.md"
+
+
+def run_commands(page: Path) -> list[tuple[str, list[str]]]:
+    """(recipe, overrides) of every complete ``depth-recipes run`` line in the page's bash blocks,
+    with the blocks' ``NAME='...'`` variables put in for ``"$NAME"``."""
+    commands = []
+    for block in re.findall(r"^```bash\n(.*?)^```", page.read_text(), flags=re.S | re.M):
+        variables = dict(re.findall(r"^(\w+)='([^']*)'$", block, flags=re.M))
+        for line in block.splitlines():
+            if line.startswith("depth-recipes run ") and not line.rstrip().endswith("..."):
+                for name, value in variables.items():
+                    line = line.replace(f'"${name}"', shlex.quote(value))
+                recipe, *rest = shlex.split(line)[2:]
+                commands.append((recipe, [arg for arg in rest if "=" in arg and not arg.startswith("--")]))
+    return commands
+
+
+def test_the_paper_commands_resolve():
+    """Each table's command on docs/howto/reproduce.md is a valid recipe and config (nothing trains)."""
+    pytest.importorskip("timm")
+    from depth_recipes.recipes import create_recipe
+
+    commands = run_commands(REPRODUCE)
+    assert len(commands) >= 8
+    for recipe, overrides in commands:
+        config = create_recipe(recipe, overrides=overrides).config
+        assert config.data.options, f"depth-recipes run {recipe}: the datasets' folders are not passed"
