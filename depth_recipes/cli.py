@@ -77,7 +77,10 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("overrides", nargs="*", metavar="key=value")
 
     ablate = commands.add_parser("ablate", help="run a grid of recipes into cells/, results.csv, tables.md, "
-                                 "report.html (resumes; docs/ablation.md)")
+                                 "report.html (resumes; docs/ablation.md)",
+                                 epilog="exit status: 0 every cell finished; 1 a cell failed or was flagged (kept "
+                                 "out of the tables; tables.md names them); 2 the grid cannot be read, or another "
+                                 "one-line error (nothing ran); 130 interrupted")
     ablate.add_argument("grid", help="the grid YAML file")
     ablate.add_argument("--out", required=True, help="the ablation folder")
     ablate.add_argument("--workers", type=int, default=1, help="local cell processes at once (default 1)")

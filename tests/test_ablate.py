@@ -195,7 +195,7 @@ def test_load_grid_file_errors(tmp_path):
 FAILING = {"recipe": "supervised", "seed": 7, "overrides": {"data.train_limit": 2}}  # no full batch of 4
 
 # A cell that trains nothing: it writes a finished run folder (the config the driver resolved, a
-# results.json, a stand-in weights file) in a fraction of a second, or fails as a seed-7 cell.
+# results.json, a one-tensor weights file) in a fraction of a second, or fails as a seed-7 cell.
 # Under STUB_SYNC (see `stub_sync`) the cells synchronise through a state file, so a test proves
 # what ran at once instead of hoping two sleeps overlap:
 # * "pair": each cell counts the cells running with it (the peak is recorded) and waits until
@@ -204,7 +204,7 @@ FAILING = {"recipe": "supervised", "seed": 7, "overrides": {"data.train_limit": 
 #   writes only once it is done (the driver must kill the cell before that).
 # A cell that waits past STUB_WAIT_S says so in its log and fails: a hang guard, not a timing.
 STUB = """
-import fcntl, json, os, pathlib, sys, time
+import fcntl, json, os, pathlib, struct, sys, time
 
 spec, config_yaml = json.loads(sys.argv[1]), sys.argv[2]
 folder = pathlib.Path(spec["folder"])
@@ -259,7 +259,8 @@ try:
     metrics = {"mae": 0.5, "abs_rel": 0.1 + spec["overrides"]["seed"] / 100, "rmse": 0.7, "delta1": 0.8,
                "delta2": 0.9, "delta3": 0.95, "protocol": "cross"}
     (folder / "results.json").write_text(json.dumps({t: metrics for t in spec["overrides"]["data.test"]}))
-    (folder / "model.safetensors").write_bytes(b"stand-in")
+    header = json.dumps({"w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}).encode()
+    (folder / "model.safetensors").write_bytes(struct.pack("<Q", len(header)) + header + bytes(4))
 finally:
     if sync:  # the cell is done: it leaves the running count
         shared(lambda s: s["running"].remove(folder.name))
@@ -624,7 +625,8 @@ def test_an_archived_grid_counts_as_finished_and_rebuilds_its_tables(ran, tmp_pa
     assert [o.status for o in result.outcomes] == ["skipped"] * 4
 
     def tables(folder):
-        return [line for line in (folder / "tables.md").read_text().splitlines() if "cells finished" not in line]
+        return [line for line in (folder / "tables.md").read_text().splitlines()
+                if line and "cells finished" not in line and not line.startswith("Not finished")]  # the failing cell
 
     assert tables(archive) == tables(out)
     assert "Training loss" in (archive / "report.html").read_text()  # curves from metrics.jsonl, no panels

@@ -85,7 +85,7 @@ CASES = [
     ("eval of a folder without config", ["eval", "{tmp}", "--data", "synthetic/va"], None, "is not a run folder"),
     ("loader option the loader does not take", ["run", "supervised", "--out", "{tmp}/run", *T,
                                                 "data.options={synthetic/replica: {colour: red}}"], None,
-     "Dataset synthetic/replica (train)"),
+     "synthetic/replica's loader takes no 'colour'"),
     ("batch larger than the data", ["run", "meta_only", "--out", "{tmp}/run", *T, "data.train_limit=3"], None,
      "lower meta.batch_size or raise data.train_limit"),
     ("unknown encoder", ["run", "supervised", "--out", "{tmp}/run", *T, "model.encoder=resnet_fifty"], None,

@@ -23,12 +23,12 @@ into ``results.csv``, ``tables.md`` and ``report.html``.
 from .backends import CellOutcome, LocalBackend, RayBackend, cell_command, run_cell_process
 from .collect import METRIC_COLUMNS, RESULT_COLUMNS, finished_results, write_results_csv
 from .grid_report import write_report
-from .runner import MAX_EXIT_STATUS, AblationResult, collect, run_grid
+from .runner import EXIT_CELLS_FAILED, EXIT_UNREADABLE, AblationResult, collect, run_grid
 from .schema import Cell, CellSpec, CompareSpec, Grid, GridError, GridSpec, Method, MethodSpec, load_grid, parse_grid
 from .tables import ablation_table, compare_methods, delta_table, grid_tables, write_tables
 
 __all__ = ["GridError", "GridSpec", "MethodSpec", "CellSpec", "CompareSpec", "Method", "Cell", "Grid", "load_grid",
-           "parse_grid", "CellOutcome", "AblationResult", "MAX_EXIT_STATUS", "LocalBackend", "RayBackend",
-           "cell_command", "run_cell_process", "run_grid", "collect", "finished_results", "write_results_csv",
-           "write_tables", "write_report", "grid_tables", "ablation_table", "delta_table", "compare_methods",
-           "RESULT_COLUMNS", "METRIC_COLUMNS"]
+           "parse_grid", "CellOutcome", "AblationResult", "EXIT_CELLS_FAILED", "EXIT_UNREADABLE", "LocalBackend",
+           "RayBackend", "cell_command", "run_cell_process", "run_grid", "collect", "finished_results",
+           "write_results_csv", "write_tables", "write_report", "grid_tables", "ablation_table", "delta_table",
+           "compare_methods", "RESULT_COLUMNS", "METRIC_COLUMNS"]

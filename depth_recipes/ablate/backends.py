@@ -23,10 +23,12 @@ import torch
 
 from ..recipes.config import ConfigError
 from ..training.run_folder import RunFolder
+from .collect import cell_problem, skipped_flag
 from .schema import Cell
 
-__all__ = ["PARENT_PID_VARIABLE", "CellOutcome", "CellCommand", "cell_spec", "cell_command", "run_cell_process",
-           "cell_outcome", "LocalBackend", "RayBackend", "Backend"]
+__all__ = ["PARENT_PID_VARIABLE", "CellOutcome", "CellCommand", "cell_spec", "cell_command", "cell_env",
+           "run_cell_process", "cell_outcome", "THREAD_VARIABLES", "usable_cpus", "default_threads", "LocalBackend",
+           "RayBackend", "Backend"]
 
 # The cell process's parent: it exits at once if that is not its parent any more (it died first).
 PARENT_PID_VARIABLE = "DEPTH_RECIPES_PARENT_PID"
@@ -39,12 +41,13 @@ Report = Callable[["CellOutcome"], None]
 
 @dataclass
 class CellOutcome:
-    """How one cell's process ended: `status` is `"finished"`, `"skipped"` (finished before this run) or
-    `"failed"`; `wall_s` its time, `log` its log file, `message` the error's last line, `host` where it
-    ran.
+    """How one cell's process ended: `status` is `"finished"`, `"skipped"` (finished before this run),
+    `"flagged"` (finished, but more than `MAX_SKIPPED_SHARE` of its updates were skipped for non-finite
+    values: kept out of the tables) or `"failed"`; `wall_s` its time, `log` its log file, `message` the
+    error's last line (or the flag's reason), `host` where it ran.
     """
     cell: str
-    status: str  # "finished", "skipped" (finished before this run), "failed"
+    status: str  # "finished", "skipped" (finished before this run), "flagged", "failed"
     wall_s: float = 0.0
     log: str = ""
     message: str = ""
@@ -64,10 +67,34 @@ def cell_command(spec: Mapping[str, Any]) -> list[str]:
     return [sys.executable, "-m", "depth_recipes.ablate.cell", json.dumps(spec)]
 
 
-def _cell_env(threads: int, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+"""The thread-count variables a cell process gets (`threads`) where the user has not set them."""
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on: its affinity mask (a container's or ``taskset``'s
+    limit), which `os.cpu_count` ignores; the count where the platform has no mask."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def default_threads(workers: int) -> int:
+    """A local cell's torch threads: the user's ``OMP_NUM_THREADS`` where set, else the usable CPUs
+    shared among ``workers``."""
+    user = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if user.isdigit() and int(user) >= 1:
+        return int(user)
+    return max(1, usable_cpus() // workers)
+
+
+def cell_env(threads: int, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of a cell process: the driver's, ``extra`` on top, ``threads`` in each of
+    `THREAD_VARIABLES` the user has not set (theirs are kept), and the parent's pid."""
     env = {**os.environ, **(extra or {})}
-    for key in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        env[key] = str(threads)
+    for key in THREAD_VARIABLES:
+        env.setdefault(key, str(threads))
     env[PARENT_PID_VARIABLE] = str(os.getpid())
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
@@ -87,7 +114,7 @@ def run_cell_process(spec: Mapping[str, Any], env: Mapping[str, str] | None = No
         log.write(f"\n==== {time.strftime('%Y-%m-%d %H:%M:%S')} host {host}, {spec['threads']} thread(s){gpu}\n")
         log.flush()
         process = subprocess.Popen(list(command(spec)), stdout=log, stderr=subprocess.STDOUT,
-                                   env=_cell_env(spec["threads"], env), stdin=subprocess.DEVNULL)
+                                   env=cell_env(spec["threads"], env), stdin=subprocess.DEVNULL)
         if started is not None:
             started(process)
         try:
@@ -113,6 +140,12 @@ def cell_outcome(cell: Cell, out: Path, result: Mapping[str, Any]) -> CellOutcom
     log = folder / "log.txt"
     returncode, host = result["returncode"], result.get("host", "")
     if returncode == 0 and RunFolder(folder).finished:
+        problem = cell_problem(out, cell)
+        if problem is not None:
+            return CellOutcome(cell.name, "failed", result["wall_s"], str(log), problem, host)
+        flag = skipped_flag(RunFolder(folder).read_results())
+        if flag is not None:
+            return CellOutcome(cell.name, "flagged", result["wall_s"], str(log), flag, host)
         return CellOutcome(cell.name, "finished", result["wall_s"], str(log), host=host)
     if returncode == 0:
         message = (f"the cell succeeded on {host or 'its worker'} but {folder} is not finished here: --out must "
@@ -134,7 +167,7 @@ class LocalBackend:
         if threads is not None and threads < 1:
             raise ConfigError(f"Invalid --threads: {threads} (must be ≥ 1)")
         self.workers = workers
-        self.threads = threads or max(1, (os.cpu_count() or 1) // workers)
+        self.threads = threads or default_threads(workers)
         self.command = command
 
     def describe(self) -> str:

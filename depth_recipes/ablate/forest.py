@@ -91,7 +91,7 @@ def scores(rows: Sequence[Mapping[str, str]], method: str, *, encoder: str, trai
     found: dict[int, float] = {}
     for row in rows:
         if (row["method"], row["encoder"], row["train"], row["test"]) == (method, encoder, train, test) \
-                and row.get(metric, "") != "":
+                and row.get(metric, "") != "" and not row.get("excluded"):  # flagged cells stay out
             seed = int(row["seed"])
             if seed in found:
                 raise ValueError(f"two rows of {method!r} for {encoder}, {train} → {test}, seed {seed}")

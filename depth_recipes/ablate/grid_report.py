@@ -12,7 +12,7 @@ from ..metrics import median_scaled
 from ..protocols import predict, protocol_for
 from ..reporting import depth_panels_figure, loss_curves_figure, meta_curves_figure, write_html_report
 from ..training import build_model, create_test_dataset, load_weights, run_weights
-from .collect import cell_folder, finished_results
+from .collect import GridState, cell_folder, grid_state
 from .forest import forest_figure, forest_rows, read_results
 from .schema import TREATED_RECIPES, Cell, Grid
 from .status import read_status
@@ -55,22 +55,33 @@ def _forest(grid: Grid, out: Path):
     return forest_figure(panel) if panel else None
 
 
-def write_report(grid: Grid, out: Path) -> Path:
-    """``report.html``: tables, loss curves per (encoder, train), MAML vs Reptile, depth panels."""
-    results = finished_results(grid, out)
+def write_report(grid: Grid, out: Path, state: GridState | None = None) -> Path:
+    """``report.html``: tables, loss curves per (encoder, train), MAML vs Reptile, depth panels; the
+    failed, damaged and flagged cells named."""
+    state = state or grid_state(grid, out)
+    results = state.finished
     finished = {c.name for c, _ in results}
-    failed = [s for name, s in read_status(out).items() if s.get("status") == "failed" and name not in finished]
+    damaged = {c.name: problem for c, problem in state.damaged}
+    failed = [f"{s['cell']}: {s['message']} (log {s['log']})" for name, s in read_status(out).items()
+              if s.get("status") == "failed" and name not in finished and name not in damaged]
+    failed += [f"{name}: {problem}" for name, problem in damaged.items()]
     sections: list[tuple[Any, ...]] = [
         ("Grid", f"{grid.description} {len(finished)} of {len(grid.cells)} cells finished; methods: "
                  f"{', '.join(m.label for m in grid.methods)}; test sets: {', '.join(grid.test)}.", None)]
     if failed:
-        sections.append(("Failed cells", "; ".join(f"{s['cell']}: {s['message']} (log {s['log']})" for s in failed),
-                         None))
+        sections.append(("Failed cells", "; ".join(failed), None))
+    if state.flagged:
+        sections.append(("Flagged cells", "Finished, but kept out of the tables and plots: " + "; ".join(
+            f"{cell.name}: {flag}" for cell, _, flag in state.flagged) + ".", None))
+    if state.skipped:
+        sections.append(("Skipped updates", "Finished and in the tables, but some updates were skipped for non-finite "
+                         "values: " + "; ".join(f"{cell.name}: {100 * share:.3g} %" for cell, share in state.skipped)
+                         + ".", None))
     forest = _forest(grid, out)
     if forest is not None:
         sections.append(("Effects", "Each comparison's paired Δ AbsRel with its 95 % bootstrap interval, per train → "
                          f"test pair (grey: intra-dataset). {COMPARISON_NOTE}.", forest))
-    for number, entry in enumerate(grid_tables(grid, out)):
+    for number, entry in enumerate(grid_tables(grid, out, state=state)):
         absolute, change = table_captions(entry, 2 * number + 1)
         sections.append((entry.heading, absolute.replace("**", ""), entry.table))
         if entry.deltas.rows:

@@ -60,7 +60,7 @@ class CellSpec:
     recipe: str | None = None  # or a registry name (with preset, label)
     preset: str | None = None
     label: str | None = None
-    encoder: str | None = None  # axes the grid lists once default to that value
+    encoder: str | None = None  # a timm name or an encoders: label; axes the grid lists once default to that value
     train: str | None = None
     seed: int | None = None
     overrides: dict[str, Any] | None = None
@@ -82,7 +82,7 @@ class GridSpec:
     name: str | None = None
     description: str = ""
     methods: list[Any] | None = None  # names or MethodSpec mappings
-    encoders: list[str] | None = None
+    encoders: list[Any] | None = None  # the model axis: timm names or {factory, factory_args, label} mappings
     train: list[str] | None = None
     test: list[str] | None = None
     seeds: list[int] | None = None
@@ -272,6 +272,51 @@ def _normalized(source: Mapping[str, Any], where: str) -> dict[str, Any]:
     return source
 
 
+def _check_unique(values: list, key: str, where: str) -> None:
+    """An axis lists each value once: a second copy would double its cells' rows in every output."""
+    seen: list = []
+    for value in values:
+        if value in seen:
+            raise GridError(f"{where}: {key} lists {value!r} twice")
+        seen.append(value)
+
+
+MODEL_KEYS = ("factory", "factory_args", "label")
+"""The keys of an ``encoders:`` entry that names an own model instead of a timm encoder."""
+
+
+def _models(entries: list, where: str) -> dict[str, dict[str, Any]]:
+    """The model axis (``encoders:``) as label → the overrides that select the model: a timm name
+    (``model.encoder``), or a mapping ``{factory, factory_args, label}`` (``model.factory`` and
+    ``model.factory_args``, labelled by ``label``, default the factory's path)."""
+    models: dict[str, dict[str, Any]] = {}
+    for index, entry in enumerate(entries):
+        at = f"{where}: encoders[{index}]"
+        if isinstance(entry, str):
+            label, axis = entry, {"model.encoder": entry}
+        elif isinstance(entry, Mapping):
+            unknown = sorted(str(k) for k in entry if k not in MODEL_KEYS)
+            if unknown:
+                raise GridError(f"{at}: unknown key {unknown[0]!r} (an own model takes {', '.join(MODEL_KEYS)})")
+            factory, args = entry.get("factory"), entry.get("factory_args") or {}
+            if not isinstance(factory, str) or not factory.strip():
+                raise GridError(f"{at}: an own model needs factory: 'package.module:function' (a timm encoder is "
+                                f"its name alone), got {factory!r}")
+            if not isinstance(args, Mapping):
+                raise GridError(f"{at}: factory_args must be a mapping of keyword arguments, got {args!r}")
+            label = entry.get("label", factory)
+            if not isinstance(label, str) or not _slug(label):
+                raise GridError(f"{at}: label must be a non-empty name, got {label!r}")
+            axis = {"model.factory": factory, "model.factory_args": dict(args)}
+        else:
+            raise GridError(f"{at}: {entry!r} is neither a timm encoder's name nor an own model "
+                            "({factory: 'package.module:function', factory_args: {...}, label: ...})")
+        if label in models:
+            raise GridError(f"{where}: encoders lists {label!r} twice")
+        models[label] = axis
+    return models
+
+
 def _check_encoders(names: list, where: str) -> None:
     """Unknown encoders at parse time (each cell would fail alone otherwise)."""
     names = [n for n in dict.fromkeys(names) if n is not None]
@@ -307,18 +352,25 @@ def parse_grid(source: Mapping[str, Any], where: str = "grid") -> Grid:
     if not test:
         raise GridError(f"{where} names no test datasets (test: [...])")
     encoders, trains, seeds = list(spec.encoders or []), list(spec.train or []), list(spec.seeds or [])
+    for key, values in (("test", test), ("encoders", encoders), ("train", trains), ("seeds", seeds)):
+        _check_unique(values, key, where)
     shared = _overrides(spec.overrides)
     _axis_overrides(shared, where, "encoders:, train:, test:, seeds:")
     for method in methods:
         _axis_overrides(method.overrides, f"{where}: method {method.id}", "the grid's encoders:, train:, test:, seeds:")
-    _check_encoders([*encoders, *(c.get("encoder") for c in spec.cells or [] if isinstance(c, Mapping))], where)
+    models = _models(encoders, where)
+    encoders = list(models)  # the labels: a cell's encoder, its folder name's and the tables' word for the model
+    timm_names = [label for label, axis in models.items() if "model.encoder" in axis]
+    _check_encoders([*timm_names, *(c.get("encoder") for c in spec.cells or []
+                                    if isinstance(c, Mapping) and c.get("encoder") not in models)], where)
 
     checked: dict[tuple, dict[str, Any]] = {}  # the seed changes nothing else: check each config once
 
     def make(method: Method, encoder: str, train: str, seed: int, extra: Mapping[str, Any], at: str) -> Cell:
         key = (method.id, encoder, train, json.dumps(extra, sort_keys=True, default=str))
         if key not in checked:
-            axes = {"model.encoder": encoder, "data.train": train, "data.test": test, "seed": seed}
+            axes = {**models.get(encoder, {"model.encoder": encoder}), "data.train": train, "data.test": test,
+                    "seed": seed}
             try:
                 overrides = _resolve(method, by_id, axes, shared, extra, at)
                 create_recipe(method.recipe, overrides=overrides)
@@ -419,9 +471,40 @@ class _UniqueKeyLoader(yaml.SafeLoader):
             key = self.construct_object(key_node, deep=True)
             if key in seen:
                 raise yaml.constructor.ConstructorError(
-                    None, None, f"duplicate key {key!r} (line {key_node.start_mark.line + 1})", key_node.start_mark)
+                    None, None, f"duplicate key {key!r}", key_node.start_mark)
             seen.add(key)
         return super().construct_mapping(node, deep=deep)
+
+
+BOOLEAN_KEYS = ("error_variance",)
+"""The grid file's true/false keys: YAML 1.1's other words for a boolean (yes, no, on, off) are refused there."""
+
+
+def _check_boolean_words(text: str, where: str) -> None:
+    """Refuse ``error_variance: yes`` (or no, on, off): YAML reads them as booleans, the grid takes
+    only true or false, as `parse_grid` refuses a quoted ``"yes"``."""
+    node = yaml.compose(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+    if not isinstance(node, yaml.MappingNode):
+        return
+    for key_node, value_node in node.value:
+        if (isinstance(key_node, yaml.ScalarNode) and key_node.value in BOOLEAN_KEYS
+                and isinstance(value_node, yaml.ScalarNode) and value_node.tag == "tag:yaml.org,2002:bool"
+                and value_node.value.lower() not in ("true", "false")):
+            raise GridError(f"{where}: {key_node.value} must be true or false, got {value_node.value!r}")
+
+
+def yaml_problem(error: yaml.YAMLError) -> str:
+    """A YAML error in one line: what is wrong, where (line and column) and in what (PyYAML's
+    first line alone is only the context, such as "while parsing a flow sequence")."""
+    problem = getattr(error, "problem", None)
+    if not problem:
+        return str(error).splitlines()[0] if str(error) else type(error).__name__
+    mark = getattr(error, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    context = getattr(error, "context", None)
+    opened = getattr(error, "context_mark", None)
+    started = f" (from line {opened.line + 1})" if context and opened is not None else ""
+    return f"{problem}{where}" + (f", {context}{started}" if context else "")
 
 
 def load_grid(path: str | os.PathLike) -> Grid:
@@ -429,8 +512,10 @@ def load_grid(path: str | os.PathLike) -> Grid:
     path = Path(path)
     if not path.is_file():
         raise GridError(f"Grid file not found: {path}")
+    text = path.read_text()
     try:
-        source = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+        source = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+        _check_boolean_words(text, str(path))
     except yaml.YAMLError as error:
-        raise GridError(f"Could not parse {path}: {str(error).splitlines()[0]}") from None
+        raise GridError(f"Could not parse {path}: {yaml_problem(error)}") from None
     return parse_grid(source, str(path))

@@ -20,7 +20,7 @@ __all__ = ["read_status", "write_status", "write_grid_copy"]
 
 # What write_status writes per cell: a CellOutcome as a mapping.
 OUTCOME_FIELDS = {"cell": "str", "status": "str", "wall_s": "number", "log": "str", "message": "str", "host": "str"}
-STATUSES = ("finished", "skipped", "failed")
+STATUSES = ("finished", "skipped", "flagged", "failed")
 
 
 def read_status(out: Path) -> dict[str, dict[str, Any]]:
@@ -53,10 +53,11 @@ def read_status(out: Path) -> dict[str, dict[str, Any]]:
 
 def write_status(out: Path, outcomes: Iterable[CellOutcome]) -> None:
     """Merge ``outcomes`` into ``status.json`` (a record, not a state: the folders are the state);
-    a skipped cell keeps the outcome recorded when it ran."""
+    a skipped cell keeps the outcome recorded when it finished, and replaces any other (a cell that
+    failed, then was finished by another run, is no longer recorded as failed)."""
     status = read_status(out)
     for outcome in outcomes:
-        if outcome.status != "skipped" or outcome.cell not in status:
+        if outcome.status != "skipped" or status.get(outcome.cell, {}).get("status") != "finished":
             status[outcome.cell] = dataclasses.asdict(outcome)
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
 

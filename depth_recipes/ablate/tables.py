@@ -13,11 +13,11 @@ from ..files import atomic_write_text
 from ..gates import GATES, constant_scores
 from ..reporting import ERROR_VARIANCE, TABLE_METRICS, Table, delta_header, format_values
 from ..stats import PairedComparison, holm, paired_comparison
-from .collect import cell_folder, finished_results
+from .collect import GridState, cell_folder, grid_state
 from .schema import Cell, Grid
 
 __all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "delta_table", "grid_tables",
-           "write_tables", "COMPARISON_NOTE"]
+           "unfinished_lines", "write_tables", "COMPARISON_NOTE"]
 
 ALPHA = 0.05
 MIN_PAIRS = 3  # the fewest paired seeds a summary draws a conclusion from
@@ -88,8 +88,9 @@ def ablation_table(rows: Mapping[str, Runs], comparisons: Sequence[tuple[str, st
     flat = _with_holm([c for row in cells.values() for c in row])
     for label in cells:
         cells[label], flat = flat[: len(metrics)], flat[len(metrics):]
-    for method, runs in rows.items():
-        table.add(method, len(runs), *(format_values([r[k] for r in runs.values()], s) for k, _, s in metrics))
+    for method, runs in rows.items():  # a method none of whose cells finished: a row of dashes
+        table.add(method, len(runs), *(format_values([r[k] for r in runs.values()], s) if runs else "—"
+                                       for k, _, s in metrics))
     if constant is not None:
         table.add("constant prediction (training median)", "",
                   *(format_values([constant[k]], s) if k in constant else "" for k, _, s in metrics))
@@ -149,17 +150,17 @@ def _gates(rows: Mapping[str, Runs], baselines: Sequence[str], protocol: str, co
             f"≤ {limit}× the constant prediction's {constant['abs_rel']:.3f}): " + "; ".join(parts) + ".")
 
 
-def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTable]:
-    """One `GridTable` per (train → test), intra-dataset tables first; ``constants``: add
-    the constant prediction's row and the learning gates (renders the test sets once)."""
-    results = finished_results(grid, out)
+def grid_tables(grid: Grid, out: Path, *, constants: bool = True, state: GridState | None = None) -> list[GridTable]:
+    """One `GridTable` per (train → test), intra-dataset tables first, a row for each method with cells
+    there (n = 0 where none finished); ``constants``: add the constant prediction's row and the
+    learning gates (renders the test sets once; a training set whose data cannot be read gets none)."""
+    results = (state or grid_state(grid, out)).finished
     metrics = (*TABLE_METRICS, ERROR_VARIANCE) if grid.error_variance else TABLE_METRICS
     encoders = list(dict.fromkeys(c.encoder for c in grid.cells))
     trains = list(dict.fromkeys(c.train for c in grid.cells))
     tables = []
     for train in trains:
-        reference = constant_scores(next(c for c in grid.cells if c.train == train).recipe().config) \
-            if constants and results else {}
+        reference = _constant_scores(grid, train) if constants and any(c.train == train for c, _ in results) else {}
         for test in grid.test:
             rows: dict[str, dict[int, dict]] = {}
             comparisons, baselines = [], []
@@ -169,14 +170,16 @@ def grid_tables(grid: Grid, out: Path, *, constants: bool = True) -> list[GridTa
                 for method in grid.methods:
                     runs = {c.seed: r[test] for c, r in results
                             if (c.method.id, c.encoder, c.train) == (method.id, encoder, train) and test in r}
-                    if runs:
+                    if runs or any((c.method.id, c.encoder, c.train) == (method.id, encoder, train)
+                                   for c in grid.cells):
                         rows[prefix + method.label] = runs
+                    if runs:
                         protocol = next(iter(runs.values())).get("protocol", protocol)
                 comparisons += [(prefix + grid.method(t).label, prefix + grid.method(b).label,
                                  f"{prefix}{grid.method(t).label} vs {grid.method(b).label}")
                                 for t, b in grid.comparisons]
                 baselines.append(prefix + grid.methods[0].label)
-            if rows:
+            if any(rows.values()):
                 kind = "intra-dataset: no scaling" if protocol == "intra" else \
                     "zero-shot cross-dataset: median scaling, 10 m cap"
                 constant = reference.get(test)
@@ -204,21 +207,64 @@ def hosts_line(out: Path, finished: Sequence[Cell]) -> str | None:
         f"{name}: {count} cell{'s' * (count != 1)}" for name, count in hosts.most_common()) + "."
 
 
-def write_tables(grid: Grid, out: Path) -> Path:
-    """``tables.md``: the paper's layout, one table per (train → test), intra-dataset first."""
-    finished = [cell for cell, _ in finished_results(grid, out)]
+def _constant_scores(grid: Grid, train: str) -> dict:
+    """The constant prediction's scores for ``train``'s cells ({} where its data cannot be read: its
+    cells failed on it, and the tables go on without the reference row)."""
+    try:
+        return constant_scores(next(c for c in grid.cells if c.train == train).recipe().config)
+    except (ValueError, TypeError, OSError):
+        return {}
+
+
+def unfinished_lines(grid: Grid, out: Path, state: GridState) -> list[str]:
+    """The sentences naming the cells the tables lack: flagged ones (finished, kept out) and the
+    rest with why (failed with status.json's message, damaged, another config, not finished); and the
+    finished cells that skipped some of their updates (in the tables)."""
+    from ..training.run_folder import MAX_SKIPPED_SHARE, DamagedFileError
+    from .status import read_status
+
+    try:
+        status = read_status(out)
+    except DamagedFileError:
+        status = {}
+    lines = []
+    if state.flagged:
+        lines.append(f"Flagged ({len(state.flagged)}, finished but not in the tables): " + "; ".join(
+            f"{cell.name} ({flag})" for cell, _, flag in state.flagged) + ".")
+    if state.skipped:
+        lines.append(f"Skipped updates ({len(state.skipped)}, in the tables: at most {MAX_SKIPPED_SHARE:.0%} of a "
+                     "run's updates may be skipped): " + "; ".join(f"{cell.name} ({100 * share:.3g} %)"
+                                                                  for cell, share in state.skipped) + ".")
+    why = {cell.name: f"damaged: {problem}" for cell, problem in state.damaged}
+    why.update({cell.name: "finished with another config" for cell in state.other_config})
+    for cell in state.missing:
+        recorded = status.get(cell.name, {})
+        why[cell.name] = (f"failed: {recorded.get('message')}" if recorded.get("status") == "failed"
+                          else "not finished")
+    if why:
+        names = [cell.name for cell in grid.cells if cell.name in why]
+        lines.append(f"Not finished ({len(names)}): " + "; ".join(f"{name} ({why[name]})" for name in names) + ".")
+    return lines
+
+
+def write_tables(grid: Grid, out: Path, state: GridState | None = None) -> Path:
+    """``tables.md``: the paper's layout, one table per (train → test), intra-dataset first, after
+    the count of finished cells and the names of the others."""
+    state = state or grid_state(grid, out)
+    finished = [cell for cell, _ in state.finished]
     seeds = sorted({c.seed for c in grid.cells})
     lines = [f"# {grid.name}", ""]
     if grid.description:
         lines += [grid.description, ""]
     lines += [f"{len(finished)} of {len(grid.cells)} cells finished; seeds {seeds}. MAE and RMSE in metres, δ in %; "
               f"↓/↑: lower/higher is better. {COMPARISON_NOTE}.", ""]
+    lines += [line for text in unfinished_lines(grid, out, state) for line in (text, "")]
     hosts = hosts_line(out, finished)
     if hosts:
         lines += [hosts, ""]
     sections = {"intra": "## Intra-dataset", "cross": "## Zero-shot cross-dataset"}
     current = None
-    for number, entry in enumerate(grid_tables(grid, out)):
+    for number, entry in enumerate(grid_tables(grid, out, state=state)):
         if sections.get(entry.protocol, entry.protocol) != current:
             current = sections.get(entry.protocol, entry.protocol)
             lines += [current, ""]
