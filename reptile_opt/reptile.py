@@ -44,7 +44,7 @@ from ._tensors import (
     sharded,
 )
 from ._wrapper import MetaWrapper, StepOutcome, WrappedOptimizer, check_inner
-from .distributed import all_reduce_mean, any_rank, check_process_group
+from .distributed import SYNCED, Synced, all_reduce_mean, any_rank, check_process_group
 from .functional import all_finite, default_foreach, found_non_finite_
 from .lerp_sgd import LerpSGD, apply_meta_step
 
@@ -54,7 +54,7 @@ MetaStepHook = Callable[["ReptileOptimizer"], None]
 SHARDED_LOCAL_MODE = (
     "Invalid process_group: local mode over sharded (FSDP2 / DTensor) parameters is not supported: under "
     "FSDP2 every inner step already reduce-scatters the gradients over the shard group, so there is "
-    "no local exploration to average; use process_group=None (synced mode), or DDP with local mode"
+    "no local exploration to average; leave process_group out (synced mode), or DDP with local mode"
 )
 
 
@@ -98,16 +98,19 @@ class ReptileOptimizer(MetaWrapper):
             optimizer's state and the lerp are fp32, and the model gets the new meta weights
             rounded to its dtype. Without it a small β·(θᴸ − θ_meta) is lost to bf16's 8-bit
             mantissa. Other parameters are unaffected.
-        process_group: ``None`` (default, "synced" mode) leaves communication to the loop:
-            under DDP the inner gradients are averaged at every inner step and the ranks stay
-            identical. A ``torch.distributed`` ProcessGroup (or ``dist.group.WORLD``) is
-            "local" mode, the local-SGD / DiLoCo scheme: each rank explores its own tasks with
-            no communication (a plain model, or DDP under ``no_sync()``), and at the meta step
-            θᴸ is averaged over the group in one bucketed all-reduce per (device, dtype)
-            before the meta update, so every rank takes the same meta step. The non-finite
+        process_group: left out (``SYNCED``, "synced" mode), communication is left to the
+            loop: under DDP the inner gradients are averaged at every inner step and the ranks
+            stay identical. A ``torch.distributed`` ProcessGroup (``dist.group.WORLD`` once
+            ``init_process_group`` has run) is "local" mode, the local-SGD / DiLoCo scheme:
+            each rank explores its own tasks with no communication (a plain model, or DDP
+            under ``no_sync()``), and at the meta step θᴸ is averaged over the group in one
+            bucketed all-reduce per (device, dtype) before the meta update, so every rank
+            takes the same meta step. The non-finite
             check runs on the average, and the closure-loss flags are combined over the
             group in the same all-reduce, so all ranks raise or skip together. Inner
-            optimizer state and buffers stay per rank.
+            optimizer state and buffers stay per rank. ``None`` is synced mode once
+            ``init_process_group`` has run and a ValueError before it, where it is what
+            ``dist.group.WORLD`` is (local mode asked for too early).
         module: the model being trained. Its buffers (BatchNorm running statistics) are saved
             at the start of each meta-iteration, checked for non-finite values at the meta
             step, and put back when a meta-iteration is skipped or raises: a NaN batch's forward
@@ -147,7 +150,7 @@ class ReptileOptimizer(MetaWrapper):
         on_nonfinite: str = "raise",
         check_finite: bool = True,
         max_consecutive_skips: int = 10,
-        process_group: ProcessGroup | None = None,
+        process_group: ProcessGroup | Synced | None = SYNCED,
         master_weights: bool = False,
         module: nn.Module | None = None,
     ) -> None:
@@ -160,10 +163,9 @@ class ReptileOptimizer(MetaWrapper):
         if foreach is not None:
             check_bool("foreach", foreach)
         check_bool("master_weights", master_weights)
-        if process_group is not None:
-            check_process_group(process_group)
+        local_group = check_process_group(process_group)  # None in synced mode
         is_sharded = sharded(p for group in inner.param_groups for p in group["params"])
-        if is_sharded and process_group is not None:
+        if is_sharded and local_group is not None:
             raise ValueError(SHARDED_LOCAL_MODE)
         # Allocated (and the factory checked) before anything changes; filled from the
         # parameters as each meta-iteration begins.
@@ -180,7 +182,7 @@ class ReptileOptimizer(MetaWrapper):
                          check_finite=check_finite, max_consecutive_skips=max_consecutive_skips, module=module)
 
         self.foreach = foreach
-        self.process_group = process_group
+        self.process_group = local_group
         self.master_weights = master_weights
         self.meta_optimizer = meta
         self._meta_groups = meta_groups

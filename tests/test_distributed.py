@@ -252,6 +252,27 @@ def test_process_group_is_checked_before_anything_changes():
         ReptileOptimizer(torch.optim.SGD(net.parameters(), lr=0.1), 2, process_group="world")
 
 
+def test_local_mode_asked_before_init_process_group_is_refused_with_nothing_changed():
+    assert not dist.is_initialized()
+    net = model()
+    inner = torch.optim.SGD(net.parameters(), lr=0.1)
+    with pytest.raises(ValueError, match=r"Invalid process_group: None, which is what torch\.distributed\.group\.WORLD "
+                                         r"is before init_process_group.*call torch\.distributed\.init_process_group"):
+        ReptileOptimizer(inner, 2, process_group=dist.group.WORLD)
+    assert not inner.state
+    assert ReptileOptimizer(inner, 2).process_group is None  # left out: synced mode
+
+
+def test_a_wrapper_given_none_once_init_process_group_has_run_is_in_synced_mode(tmp_path):
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'init'}", rank=0, world_size=1)
+    try:
+        inner = torch.optim.SGD(model().parameters(), lr=0.1)
+        assert ReptileOptimizer(inner, 2, process_group=None).process_group is None
+        assert ReptileOptimizer(inner, 2, process_group=dist.group.WORLD).process_group is dist.group.WORLD
+    finally:
+        dist.destroy_process_group()
+
+
 def test_world_before_init_process_group_is_refused_naming_the_mistake():
     assert not dist.is_initialized()
     assert check_process_group(SYNCED) is None  # the default: synced mode
