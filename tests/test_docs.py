@@ -15,12 +15,17 @@ The examples gallery (docs/examples.md) shows each script as a ``bash`` block wi
 ``python examples/...`` command, then a ``text`` block with what it prints; the test runs the
 command in this process and compares the lines, numbers aside. A ``…`` line ends a cut output
 (the lines above it are compared). The scripts that train run with fewer iterations (SHORTER).
+``python tests/test_docs.py`` pastes fresh outputs of the other commands into the page.
 """
 
+import contextlib
+import io
+import os
 import re
 import runpy
 import shlex
 import sys
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -140,24 +145,37 @@ GALLERY_CASES = [pytest.param(argv, shown, id=Path(argv[0]).name,
                  for argv, shown in gallery()]
 
 
-@pytest.mark.parametrize("argv, shown", GALLERY_CASES)
-def test_an_example_prints_what_the_gallery_shows(argv, shown, tmp_path, monkeypatch, capsys):
-    torch = pytest.importorskip("torch")
-    monkeypatch.chdir(tmp_path)
-    for folder in ("examples", "docs"):
-        (tmp_path / folder).symlink_to(ROOT / folder)
-    monkeypatch.setattr(sys, "path", list(sys.path))          # the sine scripts prepend examples/
-    monkeypatch.setattr(sys, "argv", argv + SHORTER.get(Path(argv[0]).name, []))
-    threads = torch.get_num_threads()                            # the scripts take one thread
+def run_example(argv: list[str], folder: Path) -> list[str]:
+    """The lines ``python examples/...`` prints, run in this process from ``folder`` (given links to
+    examples/ and docs/), with sys.path, sys.argv, the working folder and torch's threads restored."""
+    import torch
+
+    for name in ("examples", "docs"):
+        if not (folder / name).exists():
+            (folder / name).symlink_to(ROOT / name)
+    path, args, cwd, threads = list(sys.path), list(sys.argv), os.getcwd(), torch.get_num_threads()
+    out = io.StringIO()
     try:
-        runpy.run_path(argv[0], run_name="__main__")
+        os.chdir(folder)
+        sys.argv = list(argv)
+        with contextlib.redirect_stdout(out):
+            runpy.run_path(argv[0], run_name="__main__")
     finally:
-        torch.set_num_threads(threads)
-    printed = capsys.readouterr().out.splitlines()
+        sys.path[:], sys.argv = path, args  # the sine scripts prepend examples/
+        os.chdir(cwd)
+        torch.set_num_threads(threads)  # the scripts take one thread
+    return out.getvalue().splitlines()
+
+
+@pytest.mark.parametrize("argv, shown", GALLERY_CASES)
+def test_an_example_prints_what_the_gallery_shows(argv, shown, tmp_path):
+    pytest.importorskip("torch")
+    printed = run_example(argv + SHORTER.get(Path(argv[0]).name, []), tmp_path)
     cut = shown[-1:] == ["…"]
     expected = shape(shown[:-1] if cut else shown)
     got = shape(printed[:len(expected)] if cut else printed)
-    assert got == expected, f"{' '.join(argv)} printed:\n" + "\n".join(printed)
+    assert got == expected, (f"{' '.join(argv)} printed (`python tests/test_docs.py` pastes the outputs of "
+                             "the commands that train nothing):\n" + "\n".join(printed))
 
 
 def test_a_gallery_output_compares_numbers_aside():
@@ -194,3 +212,25 @@ def test_the_paper_commands_resolve():
     for recipe, overrides in commands:
         config = create_recipe(recipe, overrides=overrides).config
         assert config.data.options, f"depth-recipes run {recipe}: the datasets' folders are not passed"
+
+
+def write_gallery() -> None:
+    """Paste fresh outputs of the gallery's commands that train nothing (the scripts that read the
+    archived grids) into docs/examples.md, keeping each cut output's length: after the grids or
+    the statistics change, ``python tests/test_docs.py``."""
+
+    def fresh(match: re.Match[str]) -> str:
+        argv, shown = shlex.split(match.group(1))[1:], match.group(2).splitlines()
+        if Path(argv[0]).name in SHORTER:
+            return match.group(0)
+        with tempfile.TemporaryDirectory() as folder:
+            printed = run_example(argv, Path(folder))
+        if shown[-1:] == ["…"]:
+            printed = printed[:len(shown) - 1] + ["…"]
+        return match.group(0).replace(match.group(2), "\n".join(printed) + "\n")
+
+    GALLERY.write_text(COMMAND.sub(fresh, GALLERY.read_text()))
+
+
+if __name__ == "__main__":
+    write_gallery()
