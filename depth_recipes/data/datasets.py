@@ -101,7 +101,9 @@ class FolderDataset(DepthDataset):
     """A plain folder: ``rgb/<stem>.png|jpg`` beside ``depth/<stem>.png|npy|pfm``.
 
     16-bit PNG depth is multiplied by ``depth_scale`` (0.001 for millimetres); npy and pfm are
-    taken as metres times ``depth_scale``. Intrinsics: ``intrinsics=(fx, fy, cx, cy)`` in pixels,
+    taken as metres times ``depth_scale``. Without ``depth_scale``, 16-bit PNGs whose first map
+    has a median above `MILLIMETRE_HINT` (metres) are refused as millimetres (``depth_scale=1``
+    takes them as metres). Intrinsics: ``intrinsics=(fx, fy, cx, cy)`` in pixels,
     or an ``intrinsics.txt`` in the root holding those four numbers; by default a 60° horizontal
     field of view. ``split`` picks the subfolder ``root/<split>`` when there is one.
     """
@@ -109,7 +111,10 @@ class FolderDataset(DepthDataset):
     IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # matched case-insensitively (".PNG", ".JPG" too)
     DEPTH_SUFFIXES = (".png", ".npy", ".pfm")
 
-    def __init__(self, root=None, split: str | None = None, *, depth_scale: float = 1.0,
+    MILLIMETRE_HINT = 100.0
+    """A median 16-bit PNG depth (at scale 1) above this is millimetres, not metres."""
+
+    def __init__(self, root=None, split: str | None = None, *, depth_scale: float | None = None,
                  intrinsics: tuple[float, float, float, float] | None = None, transform=None,
                  cap: float | None = None) -> None:
         super().__init__(transform, cap)
@@ -127,12 +132,31 @@ class FolderDataset(DepthDataset):
             self.samples.append((image, depth_by_stem[stem]))
         if not self.samples:
             raise DatasetFileNotFoundError(f"Folder dataset {rgb_dir} holds no images")
-        self.depth_scale = depth_scale
+        self.depth_scale = 1.0 if depth_scale is None else depth_scale
+        if depth_scale is None:
+            self._refuse_millimetres(root)
         if intrinsics is None and (root / "intrinsics.txt").is_file():
             intrinsics = self._read_intrinsics(root / "intrinsics.txt")
         elif intrinsics is not None:
             intrinsics = self._check_intrinsics(intrinsics, "intrinsics=")
         self.intrinsics = intrinsics
+
+    def _refuse_millimetres(self, root: Path) -> None:
+        """The first 16-bit PNG depth map read at scale 1: millimetres (its median above
+        MILLIMETRE_HINT m) would train and test a model on depths a thousand times too far."""
+        depth_path = next((d for _, d in self.samples if d.suffix.lower() == ".png"), None)
+        if depth_path is None:
+            return
+        try:
+            depth = read_depth_png(depth_path, 1.0)
+        except DatasetFileError:  # named when the item is read
+            return
+        positive = depth[depth > 0]
+        median = float(positive.median()) if positive.numel() else 0.0
+        if median > self.MILLIMETRE_HINT:
+            raise ValueError(f"Folder dataset {root}: the depth PNGs look like millimetres ({depth_path.name}: median "
+                             f"{median:.0f} at depth_scale=1); pass depth_scale=0.001 (data.options: {{folder: "
+                             "{depth_scale: 0.001}}), or depth_scale=1 if they are metres")
 
     @staticmethod
     def _by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
