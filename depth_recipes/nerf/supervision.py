@@ -11,6 +11,9 @@ A depth model's prediction is masked (the ray gets colour loss only) where it is
   saturates there, so the value says "at least / at most", not a depth (a ``model.factory``
   model is checked so where it has ``min_depth`` and ``max_depth`` attributes);
 * outside the ray's [near, far] (the scene's box): no surface of the scene can be there.
+
+A depth model none of whose predictions supervises a ray is refused (its variant would be
+``none``'s).
 """
 
 from __future__ import annotations
@@ -142,4 +145,9 @@ def depth_targets(source: DepthSource, views: list[dict], near: Tensor, far: Ten
     distance = torch.stack([depth_to_distance(planar[i], *_intrinsics(v)) for i, v in enumerate(views)])
     distance, mask = distance.reshape(len(views), -1), mask.reshape(len(views), -1)
     mask &= (distance >= near) & (distance <= far)
+    if source.path is not None and not bool(mask.any()):
+        raise ConfigError(f"Invalid --depth {source.path}: none of its model's {mask.numel()} predicted depths on the "
+                          "training views supervises a ray (each is saturated at the model's min_depth or max_depth, "
+                          "or outside the scene's near-far bounds), so its variant would train as 'none'; check the "
+                          "run's model.min_depth/model.max_depth and that it was trained on this kind of scene")
     return torch.where(mask, distance, torch.zeros_like(distance)), mask
