@@ -8,6 +8,7 @@ wrapper, take Reptile's own ``reptile_`` keywords, and fail where timm fails.
 import ast
 import copy
 import inspect
+import json
 import logging
 from pathlib import Path
 
@@ -72,7 +73,8 @@ def test_the_inner_optimizer_is_timms(name):
     kwargs = dict(HYPER, eps=1e-6) if get_optimizer_info(name).has_eps else HYPER
     reference = create_optimizer_v2(model, name, **kwargs)
     opt = create_optimizer_v2(model, "reptile_" + name, **kwargs)
-    assert type(opt) is ReptileOptimizer and type(opt.inner) is type(reference)
+    assert type(opt) is get_optimizer_class("reptile_" + name, bind_defaults=False)
+    assert isinstance(opt, ReptileOptimizer) and type(opt.inner) is type(reference)
     assert groups(opt) == groups(reference)
     assert opt.inner.defaults == reference.defaults
     # timm's weight-decay groups: biases and norm weights (all 1-d) without decay.
@@ -152,7 +154,8 @@ def test_one_registered_entry_per_timm_name():
     assert "sgd" in info.description and get_optimizer_info("reptile_adamw").has_betas
     params = [torch.nn.Parameter(torch.zeros(3))]
     opt = get_optimizer_class("reptile_sgd")(params, lr=0.1, momentum=0.9, reptile_inner_steps=2)
-    assert type(opt) is ReptileOptimizer and opt.inner_steps == 2 and opt.param_groups[0]["nesterov"]
+    assert type(opt) is get_optimizer_class("reptile_sgd", bind_defaults=False)
+    assert isinstance(opt, ReptileOptimizer) and opt.inner_steps == 2 and opt.param_groups[0]["nesterov"]
     raw = get_optimizer_class("reptile_sgd", bind_defaults=False)(params, lr=0.1)
     assert not raw.param_groups[0]["nesterov"]
 
@@ -171,16 +174,54 @@ def test_register_is_idempotent_and_picks_up_names_registered_later(caplog):
     assert type(opt.inner) is torch.optim.SGD
 
 
-def test_the_launcher_runs_a_script_with_the_names_registered(tmp_path, monkeypatch):
-    script, result = tmp_path / "train.py", tmp_path / "result.txt"
-    script.write_text(
-        "import sys, torch\nfrom timm.optim import create_optimizer_v2\n"
-        "opt = create_optimizer_v2([torch.nn.Parameter(torch.zeros(2))], sys.argv[2], lr=0.1)\n"
-        "open(sys.argv[1], 'w').write(type(opt).__name__ + ' ' + type(opt.inner).__name__ + ' ' + __name__)\n")
+# What timm's train.py does with the optimizer (train_one_epoch, then validate and save_checkpoint),
+# call for call; train.py itself is in timm's repository, not in its wheel.
+TRAIN_LOOP = """
+import json, sys, torch
+from timm.optim import create_optimizer_v2
+torch.manual_seed(0)
+model = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.Tanh(), torch.nn.Linear(3, 2))
+optimizer = create_optimizer_v2(model, sys.argv[2], lr=0.1, reptile_inner_steps=3)
+loader = [(torch.randn(2, 4), torch.randint(0, 2, (2,))) for _ in range(4)]  # 4 updates an epoch, L = 3
+result = {"names": [type(optimizer).__name__, type(optimizer.inner).__name__, __name__], "epochs": []}
+for epoch in range(2):
+    second_order = hasattr(optimizer, "is_second_order") and optimizer.is_second_order
+    model.train()
+    optimizer.zero_grad()
+    for input, target in loader:
+        loss = torch.nn.functional.cross_entropy(model(input), target)
+        loss.backward(create_graph=second_order)
+        optimizer.step()
+        optimizer.zero_grad()
+    if hasattr(optimizer, "sync_lookahead"):
+        optimizer.sync_lookahead()
+    validated = [p.detach().clone() for p in model.parameters()]  # what validate() and the checkpoint see
+    with optimizer.swap_meta_weights():
+        meta = [p.detach().clone() for p in model.parameters()]
+    result["epochs"].append({"second_order": second_order, "meta_steps": optimizer.meta_step_count,
+                             "sees_meta_weights": all(torch.equal(v, m) for v, m in zip(validated, meta)),
+                             "finite": all(bool(p.isfinite().all()) for p in validated)})
+open(sys.argv[1], "w").write(json.dumps(result))
+"""
+
+
+@pytest.mark.parametrize("name", ["reptile_sgd", "reptile_adahessian"])
+def test_the_launcher_runs_timms_train_loop_on_the_meta_weights(name, tmp_path, monkeypatch):
+    """Through ``python -m reptile_opt.integrations.timm``: the names are registered in the script,
+    and train.py's calls (``is_second_order`` for the backward, ``sync_lookahead()`` at the end of
+    each epoch) leave the model on the meta weights for validation and the checkpoint, with 4
+    updates an epoch and L = 3 (a meta step at update 3, then one on the epoch's last update)."""
+    script, result = tmp_path / "train.py", tmp_path / "result.json"
+    script.write_text(TRAIN_LOOP)
     monkeypatch.setattr("sys.argv", ["-m"])
     monkeypatch.setattr("sys.path", list(__import__("sys").path))
-    reptile_timm._main([str(script), str(result), "reptile_adamw"])
-    assert result.read_text() == "ReptileOptimizer AdamW __main__"
+    reptile_timm._main([str(script), str(result), name])
+    got = json.loads(result.read_text())
+    inner = type(create_optimizer_v2([torch.nn.Parameter(torch.zeros(2))], name[len("reptile_"):])).__name__
+    assert got["names"] == ["ReptileOptimizer", inner, "__main__"]
+    second_order = name == "reptile_adahessian"
+    assert got["epochs"] == [{"second_order": second_order, "meta_steps": 2 * (epoch + 1), "sees_meta_weights": True,
+                              "finite": True} for epoch in range(2)]
 
 
 def test_import_reptile_opt_stays_free_of_timm():

@@ -33,13 +33,30 @@ it does not know (``ValueError: Optimizer reptile_nosuch not found in registry``
 than building the name's last ``_``-token as timm would.
 
 How: the entries are real ``OptimInfo`` registrations (they list, ``get_optimizer_info`` reads
-the inner optimizer's ``has_eps``/``has_momentum``/``has_betas``, and
-``get_optimizer_class("reptile_sgd")(params, lr=0.1)`` builds a Reptile SGD). But timm's
-``OptimizerRegistry.create_optimizer`` never looks a full name up: it keeps the last
-``_``-token of the name (``reptile_adamw`` -> ``adamw``) and hard-codes the one prefix it knows,
-``lookahead_``, with no hook for other wrappers. So ``register`` also replaces, on that one
-registry *instance*, its ``create_optimizer`` with a wrapper that handles names with a
-``reptile`` token and passes every other call to the original, unchanged.
+the inner optimizer's ``has_eps``/``has_momentum``/``has_betas``/``second_order``), and each
+entry's ``opt_class`` is a real ``torch.optim.Optimizer`` class, as timm's contract asks of every
+registered name: ``get_optimizer_class("reptile_sgd", bind_defaults=False)`` is the class
+``reptile_opt.integrations.timm.reptile_sgd``, a ``ReptileOptimizer`` subclass built as
+``reptile_sgd(params, lr=0.1, reptile_inner_steps=4)`` (the inner optimizer from ``params``
+and the other keywords, as timm builds ``sgd``). But timm's ``OptimizerRegistry.create_optimizer``
+never looks a full name up: it keeps the last ``_``-token of the name (``reptile_adamw`` ->
+``adamw``) and hard-codes the one prefix it knows, ``lookahead_``, with no hook for other
+wrappers. So ``register`` also replaces, on that one registry *instance*, its
+``create_optimizer`` with a wrapper that handles names with a ``reptile`` token (it builds the
+inner optimizer through timm's own factory and wraps it in the name's class) and passes every
+other call to the original, unchanged.
+
+Each class is named ``ReptileOptimizer`` (``type(opt).__name__``): its messages and its
+state_dict's ``kind`` are ``ReptileOptimizer``'s, so a checkpoint of ``reptile_adamw`` loads into
+a hand-built ``ReptileOptimizer`` over the same AdamW and back. Its qualified name is the
+registered name, and the default registry's classes are attributes of this module, so an
+instance pickles by reference to its class, as a torch.optim optimizer does.
+
+For timm's ``train.py``: ``is_second_order`` is the inner entry's ``second_order``, so
+``reptile_adahessian`` gets the ``create_graph=True`` backward Adahessian needs, and
+``sync_lookahead()``, which ``train.py`` calls at the end of every epoch, is
+``ReptileOptimizer``'s: a meta step now if the meta-iteration has inner steps, so the epoch's
+validation and checkpoint see the meta weights.
 
 Names timm registers later (your own ``OptimInfo``) get their ``reptile_`` entry when
 ``register()`` is called again; it is idempotent.
@@ -56,7 +73,7 @@ import inspect
 import runpy
 import sys
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 # timm.optim re-exports these without __all__, which mypy --strict does not count as an export.
 from timm.optim._optim_factory import OptimizerRegistry, default_registry
@@ -66,7 +83,7 @@ from torch.optim.optimizer import ParamsT
 
 from ..reptile import ReptileOptimizer
 
-__all__ = ["DEFAULT_INNER_STEPS", "DEFAULT_META_LR", "PREFIX", "ReptileFactory", "register"]
+__all__ = ["DEFAULT_INNER_STEPS", "DEFAULT_META_LR", "PREFIX", "TimmReptileOptimizer", "register"]
 
 PREFIX = "reptile_"  # of the optimizer names and of Reptile's keyword arguments
 """The prefix of the registered optimizer names and of Reptile's keyword arguments."""
@@ -95,28 +112,60 @@ def _has_reptile_prefix(name: str) -> bool:
     return "reptile" in name.lower().split("_")[:-1]
 
 
-class ReptileFactory:
-    """The ``opt_class`` of a ``reptile_<inner>`` entry: ``factory(params, **kwargs)`` builds
-    ``ReptileOptimizer(inner_class(params, **kwargs), ...)``, Reptile's ``reptile_`` keywords
-    taken out of ``kwargs`` first.
+class TimmReptileOptimizer(ReptileOptimizer):
+    """The base of the ``opt_class`` of every ``reptile_<inner>`` entry: one subclass per name,
+    ``timm.optim.get_optimizer_class("reptile_<inner>", bind_defaults=False)``.
 
-    This is what ``timm.optim.get_optimizer_class("reptile_<inner>")`` returns (with the inner
-    entry's defaults bound unless ``bind_defaults=False``, as for the inner name).
-    ``create_optimizer_v2`` does not call it: it builds the inner optimizer through timm's own
-    factory, param groups and all, and wraps that.
+    ``cls(params, **kwargs)`` is ``ReptileOptimizer(inner_class(params, **kwargs), ...)``, where
+    ``inner_class`` is the ``<inner>`` entry's own class and Reptile's ``reptile_`` keywords are
+    taken out of ``kwargs`` first (``reptile_inner_steps`` and ``reptile_meta_lr`` default to
+    timm's Lookahead's 6 and 0.5). ``get_optimizer_class("reptile_<inner>")`` binds the inner
+    entry's defaults, as it does for ``<inner>``. ``create_optimizer_v2`` does not call the class:
+    it builds the inner optimizer through timm's own factory, param groups and all, and wraps that
+    in an instance of the same class.
+
+    Attributes:
+        inner_name: the timm name of the inner optimizer (``"adamw"`` for ``reptile_adamw``).
+        registry: the timm ``OptimizerRegistry`` the inner name is looked up in.
+        is_second_order: the inner entry's ``second_order`` (timm's ``train.py`` reads it to
+            backward with ``create_graph=True``).
     """
 
-    def __init__(self, registry: OptimizerRegistry, inner_name: str) -> None:
-        self.registry = registry
-        self.inner_name = inner_name
+    inner_name: ClassVar[str]
+    registry: ClassVar[OptimizerRegistry]
+    is_second_order = False  # per name: the inner entry's second_order
 
-    def __call__(self, params: ParamsT, **kwargs: Any) -> ReptileOptimizer:
+    def __init__(self, params: ParamsT, **kwargs: Any) -> None:
+        if "inner_name" not in type(self).__dict__:
+            raise TypeError("TimmReptileOptimizer is the base of the reptile_<name> classes; get one with "
+                            "timm.optim.get_optimizer_class('reptile_<name>')")
         reptile_args = _pop_reptile_kwargs(kwargs)
         inner_class = self.registry.get_optimizer_class(self.inner_name, bind_defaults=False)
-        return ReptileOptimizer(inner_class(params, **kwargs), **reptile_args)
+        super().__init__(inner_class(params, **kwargs), **reptile_args)
 
-    def __repr__(self) -> str:
-        return f"ReptileFactory({self.inner_name!r})"
+    @classmethod
+    def wrap(cls, inner: Optimizer, **reptile_args: Any) -> TimmReptileOptimizer:
+        """An instance of this class over ``inner``, an optimizer built already (what
+        ``create_optimizer_v2`` returns): ``reptile_args`` are ``ReptileOptimizer``'s keywords."""
+        opt = cls.__new__(cls)
+        ReptileOptimizer.__init__(opt, inner, **reptile_args)
+        return opt
+
+
+def _optimizer_class(registry: OptimizerRegistry, name: str, second_order: bool) -> type[TimmReptileOptimizer]:
+    """The ``opt_class`` of ``reptile_<name>``: a ``TimmReptileOptimizer`` named ``ReptileOptimizer``
+    (messages and state_dict ``kind``), qualified as the registered name (pickle)."""
+    reptile_name = PREFIX + name
+    namespace = {
+        "__module__": __name__,
+        "__qualname__": reptile_name,
+        "__doc__": f"ReptileOptimizer over timm's {name!r}: ``{reptile_name}(params, **kwargs)`` (see "
+                   f"TimmReptileOptimizer).",
+        "inner_name": name,
+        "registry": registry,
+        "is_second_order": bool(second_order),
+    }
+    return cast("type[TimmReptileOptimizer]", type("ReptileOptimizer", (TimmReptileOptimizer,), namespace))
 
 
 class _CreateOptimizer:
@@ -143,21 +192,23 @@ class _CreateOptimizer:
                 f"reptile_inner_steps={DEFAULT_INNER_STEPS} and reptile_meta_lr={DEFAULT_META_LR}, are "
                 f"timm's Lookahead's)"
             )
-        factory = self.registry.get_optimizer_info(name).opt_class  # timm's ValueError if not registered
-        if not isinstance(factory, ReptileFactory):  # someone else's entry: timm's own handling
-            return cast(Optimizer, self.original(model_or_params, opt, *args, **kwargs))
+        opt_class = self.registry.get_optimizer_info(name).opt_class  # timm's ValueError if not registered
+        if not (isinstance(opt_class, type) and issubclass(opt_class, TimmReptileOptimizer)):
+            return cast(Optimizer, self.original(model_or_params, opt, *args, **kwargs))  # someone else's entry
         reptile_args = _pop_reptile_kwargs(kwargs)
-        inner = self.original(model_or_params, factory.inner_name, *args, **kwargs)
-        return ReptileOptimizer(inner, **reptile_args)
+        inner = self.original(model_or_params, opt_class.inner_name, *args, **kwargs)
+        return opt_class.wrap(inner, **reptile_args)
 
 
 def register(registry: OptimizerRegistry | None = None) -> list[str]:
     """Register ``reptile_<name>`` in ``registry`` (timm's default one) for each name it knows.
 
     Each entry is the inner entry's ``OptimInfo`` with the name, the description and the
-    ``opt_class`` (a ``ReptileFactory``) replaced. The registry's ``create_optimizer`` is wrapped
-    once (see the module docstring for why). Idempotent: names registered already, by this
-    function or by anyone, are left alone. Returns the names registered by this call.
+    ``opt_class`` (a ``TimmReptileOptimizer`` subclass) replaced; the default registry's classes
+    also become attributes of this module, by their registered name. The registry's
+    ``create_optimizer`` is wrapped once (see the module docstring for why). Idempotent: names
+    registered already, by this function or by anyone, are left alone. Returns the names
+    registered by this call.
     """
     registry = default_registry if registry is None else registry
     if not isinstance(registry.create_optimizer, _CreateOptimizer):
@@ -169,14 +220,15 @@ def register(registry: OptimizerRegistry | None = None) -> list[str]:
         if "reptile" in name.split("_") or reptile_name in known:
             continue
         inner_info = registry.get_optimizer_info(name)
+        opt_class = _optimizer_class(registry, name, inner_info.second_order)
         registry.register(dataclasses.replace(
             inner_info,
             name=reptile_name,
-            # OptimInfo annotates opt_class as an optimizer class; timm only calls it, as
-            # opt_class(params, **kwargs), which a ReptileFactory takes.
-            opt_class=cast("type[Optimizer]", ReptileFactory(registry, name)),
+            opt_class=opt_class,
             description=f"Reptile (reptile_opt.ReptileOptimizer) over {name}: {inner_info.description}",
         ))
+        if registry is default_registry:  # what pickle finds the class by
+            globals()[reptile_name] = opt_class
         added.append(reptile_name)
     return added
 
