@@ -59,10 +59,21 @@ class GradientAccumulation(WrappedOptimizer):
 
     ``last_outcome`` is ``StepOutcome.ACCUMULATING`` inside a window, ``STEPPED`` when the inner
     optimizer stepped, ``SKIPPED`` when the window was dropped.
+
+    Under a ``torch.amp.GradScaler``, call ``scaler.step(opt)`` and ``scaler.update()`` at every
+    micro-batch, as without accumulation: the window's sum is unscaled once, at its end. A
+    window with an overflowing micro-batch is dropped uncounted (the scaler lowers the scale),
+    and so is one inside which the scale grew (its micro-batches were summed at different
+    scales: keep the scaler's ``growth_interval``, 2000 by default, well above N). Call
+    ``scaler.unscale_(opt)`` (to clip) only on the window's last micro-batch.
     """
 
     KEY = "accumulation"
     STATE_KEYS = ("accumulation_steps", "micro_step_count", "window_count", "no_grad")
+    # torch.amp.GradScaler then calls every step() with ``grad_scale`` and ``found_inf`` set
+    # instead of unscaling the gradients itself, which would unscale the window's sum so far
+    # again at every micro-batch: the window is unscaled once, at its end.
+    _step_supports_amp_scaling = True
     UPDATE = "accumulation window"
     NESTING_HINT = "wrap the plain inner optimizer once, with accumulation_steps the product"
 
@@ -74,6 +85,8 @@ class GradientAccumulation(WrappedOptimizer):
         self.accumulation_steps = accumulation_steps
         self.micro_step_count = 0  # micro-batches accumulated in the current window
         self.window_count = 0  # windows whose inner step was taken
+        self._scales: list[Tensor] = []  # a GradScaler's scale at each of the window's steps
+        self._found_inf: Tensor | None = None  # its inf/NaN flags over the window, summed (on device)
 
     @property
     def _in_update(self) -> bool:
@@ -124,6 +137,8 @@ class GradientAccumulation(WrappedOptimizer):
         self._adopt_new_groups()
         if self.micro_step_count == 0:
             self._begin_update()
+            self._scales, self._found_inf = [], None
+        self._note_scaler()
         if not self.last_micro_step:
             loss = None
             if closure is not None:
@@ -133,6 +148,8 @@ class GradientAccumulation(WrappedOptimizer):
             self.micro_step_count += 1
             self.last_outcome = StepOutcome.ACCUMULATING
             return loss
+        if self._scaler_skips_window():
+            return None
         try:
             if closure is None:
                 self._end_window()
@@ -160,17 +177,53 @@ class GradientAccumulation(WrappedOptimizer):
             if bad is not None:
                 raise _NonFiniteWindow(bad)
         local = local_tensors(grads)  # DTensor gradients (FSDP2): each rank's shards
-        if local and self.accumulation_steps > 1:
-            torch._foreach_div_(local, float(self.accumulation_steps))
+        # the scaler's scale, unless the loop unscaled the window itself (or no scaler steps it)
+        scaled = bool(self._scales) and self.__dict__.get("grad_scale") is not None
+        divisor = float(self.accumulation_steps) * (float(self._scales[-1]) if scaled else 1.0)
+        if local and divisor != 1.0:
+            torch._foreach_div_(local, divisor)
+
+    def _note_scaler(self) -> None:
+        """Under ``scaler.step(opt)``: the scale and the inf flag of this micro-batch's step."""
+        found_inf = self.__dict__.get("found_inf")
+        if found_inf is None:
+            return
+        scale = self.__dict__.get("grad_scale")
+        if scale is None:  # scaler.unscale_(opt) ran before this step
+            if not self.last_micro_step:
+                raise RuntimeError(
+                    "GradientAccumulation: scaler.unscale_(opt) in the middle of a window unscales the gradients "
+                    "accumulated so far again; unscale on the window's last micro-batch only "
+                    "(if opt.last_micro_step: scaler.unscale_(opt))")
+        else:
+            self._scales.append(scale.detach().clone())
+        found = found_inf.detach().clone()
+        self._found_inf = found if self._found_inf is None else self._found_inf + found
+
+    def _scaler_skips_window(self) -> bool:
+        """A window the GradScaler found overflowing, or whose scale changed inside it (its
+        micro-batches' gradients were summed at different scales), is dropped uncounted, as
+        the scaler drops a step: the scaler lowers the scale, and the next step() begins a window."""
+        if self._found_inf is None:
+            return False
+        scales = torch.stack(self._scales) if self._scales else None
+        mixed = scales is not None and bool((scales != scales[0]).any())
+        if not mixed and not bool(self._found_inf):
+            return False
+        self.inner.zero_grad(set_to_none=True)
+        self.micro_step_count = 0
+        self.last_outcome = StepOutcome.SKIPPED
+        return True
 
     def restart_window(self) -> None:
         """Discard the window's gradients and micro-batches, counting no skip: the next ``step()``
         begins the window again.
 
-        For a ``torch.amp.GradScaler`` whose ``scaler.step(opt)`` found the window's scaled
-        gradients overflowing and so never called the window's last ``step()``: the loop replays
-        the window's micro-batches at the lowered scale. The weights and inner state are
-        untouched (no step was taken); the module's buffers are the loop's to put back.
+        For a loop that drops a window itself (say, to replay its micro-batches). Under
+        ``scaler.step(opt)`` at every micro-batch, a window the scaler found overflowing is
+        dropped this way on its own (``last_outcome`` ``SKIPPED``, not counted in
+        ``skipped_steps``). The weights and inner state are untouched (no step was taken); the
+        module's buffers are the loop's to put back.
         """
         self.inner.zero_grad(set_to_none=True)
         self.micro_step_count = 0

@@ -132,10 +132,55 @@ def test_a_closure_with_sgd_equals_the_plain_loop_and_lbfgs_may_re_evaluate():
     assert lbfgs.micro_step_count == 0 and lbfgs.inner.state[next(model.parameters())]["n_iter"] == 4
 
 
+def scaler_windows(count=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [[(torch.randn(4, 3, generator=g, dtype=torch.float64),
+              torch.randn(4, 2, generator=g, dtype=torch.float64)) for _ in range(2)] for _ in range(count)]
+
+
+def test_scaler_step_at_every_micro_batch_unscales_each_window_once():
+    """The natural loop, scaler.step(opt) and scaler.update() at every micro-batch: the windows
+    equal plain accumulation (scaling by powers of two is exact); the window that overflows
+    is dropped uncounted and the scale halves."""
+    model, reference = linear(), linear()
+    opt = GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2)
+    plain = GradientAccumulation(torch.optim.SGD(reference.parameters(), lr=0.1), 2)
+    scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 8)
+    outcomes = []
+    for w, window in enumerate(scaler_windows()):
+        for i, (x, y) in enumerate(window):
+            opt.zero_grad()
+            scaler.scale(torch.nn.functional.mse_loss(model(x), y)).backward()
+            if w == 1 and i == 1:
+                model.weight.grad.fill_(float("inf"))
+            scaler.step(opt)
+            scaler.update()
+        outcomes.append(opt.last_outcome)
+        if w != 1:
+            for x, y in window:
+                plain.zero_grad()
+                torch.nn.functional.mse_loss(reference(x), y).backward()
+                plain.step()
+    assert outcomes == [StepOutcome.STEPPED, StepOutcome.SKIPPED, StepOutcome.STEPPED, StepOutcome.STEPPED]
+    assert (opt.window_count, opt.skipped_steps, scaler.get_scale()) == (3, 0, 2.0 ** 7)
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), reference.parameters(), strict=True))
+
+
+def test_scaler_unscale_in_the_middle_of_a_window_is_refused():
+    model = linear()
+    opt = GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2)
+    scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 8)
+    x, y = scaler_windows(1)[0][0]
+    scaler.scale(torch.nn.functional.mse_loss(model(x), y)).backward()
+    scaler.unscale_(opt)
+    with pytest.raises(RuntimeError, match=r"unscale on the window's last micro-batch only"):
+        scaler.step(opt)
+
+
 def test_restart_window_replays_a_window_a_gradscaler_found_overflowing():
-    """scaler.step(opt) never calls the window's last step() when the gradients overflow;
-    restart_window() drops the window uncounted, and replaying it at the halved scale equals a
-    run without the overflow (scaling by powers of two is exact)."""
+    """scaler.step(opt) on the window's last micro-batch only: a window that overflows is
+    dropped uncounted, and replaying it at the halved scale equals a run without the overflow
+    (scaling by powers of two is exact)."""
     model, reference = linear(), linear()
     opt = GradientAccumulation(torch.optim.SGD(model.parameters(), lr=0.1), 2)
     plain = GradientAccumulation(torch.optim.SGD(reference.parameters(), lr=0.1), 2)
@@ -156,8 +201,7 @@ def test_restart_window_replays_a_window_a_gradscaler_found_overflowing():
                 scaler.step(opt)
                 scaler.update()
             if opt.last_outcome is not StepOutcome.STEPPED:
-                assert opt.micro_step_count == 1  # the scaler did not call the window's last step()
-                opt.restart_window()
+                assert opt.last_outcome is StepOutcome.SKIPPED  # dropped: the scaler found an inf
                 assert opt.micro_step_count == 0 and all(p.grad is None for p in model.parameters())
         for x, y in window:
             plain.zero_grad()
