@@ -3,11 +3,14 @@ is (the run's config stored with the weights), and the line on stderr says what 
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
+from depth_recipes.cli import main
 from depth_recipes.pipeline import run_recipe
 from depth_recipes.recipes import create_recipe
-from depth_recipes.training import RunFolder
+from depth_recipes.training import RunFolder, build_model
 from depth_recipes.training.run_folder import assumed_config_note, stored_run_config
 
 from .tiny import TINY
@@ -33,3 +36,20 @@ def test_the_stored_config_and_the_note_without_the_cli(finished, tmp_path):
     note = assumed_config_note(finished.weights, stored, stored, "synthetic/va")
     assert "data.train=synthetic/replica: synthetic/va is scored zero-shot" in note
     assert "data.options.synthetic/va={'environments': 2, 'views_per_environment': 3}" in note
+
+
+@pytest.mark.parametrize("command", ["eval", "export-pointcloud"])
+def test_a_dpt_model_at_a_size_its_patch_does_not_divide_is_one_line(tmp_path, capsys, command):
+    """A ViT's weights scored at data.size=[40, 40] with patch 16: refused naming the sizes on
+    either side, not a traceback from the forward pass."""
+    config = create_recipe("supervised", overrides={**TINY, "model.encoder": "test_vit", "model.decoder": "dpt"}).config
+    folder = RunFolder(tmp_path / "run")
+    folder.path.mkdir()
+    folder.write_weights(build_model(config), config)
+    folder.write_config(config)
+    args = [f"data.size={json.dumps([40, 40])}"] + (["--out", str(tmp_path / "p.ply")] if command != "eval" else [])
+    assert main([command, str(folder.path), "--data", "synthetic/va", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("model.encoder=test_vit (model.decoder=dpt) cannot take data.size=[40, "
+                                             "40]: its patch 16×16 must divide each side (data.size=[32, 32] or "
+                                             "[48, 48])"), err

@@ -63,17 +63,33 @@ def build_model(config: RecipeConfig, init_depth: float | None = None) -> nn.Mod
         return _own_model(config, init_depth)
     try:
         if config.model.decoder == "dpt":
-            return DPTDepthNet(config.model.encoder, img_size=tuple(config.data.size),
-                               pretrained=config.model.pretrained, pretrained_path=config.model.pretrained_path,
-                               min_depth=config.model.min_depth, max_depth=config.model.max_depth,
-                               init_depth=init_depth, layer_scale_init=config.model.layer_scale_init,
-                               encoder_args=config.model.encoder_args)
+            dpt = DPTDepthNet(config.model.encoder, img_size=tuple(config.data.size),
+                              pretrained=config.model.pretrained, pretrained_path=config.model.pretrained_path,
+                              min_depth=config.model.min_depth, max_depth=config.model.max_depth,
+                              init_depth=init_depth, layer_scale_init=config.model.layer_scale_init,
+                              encoder_args=config.model.encoder_args)
+            _check_patch(dpt, config)
+            return dpt
         return DepthNet(config.model.encoder, pretrained=config.model.pretrained,
                         pretrained_path=config.model.pretrained_path, min_depth=config.model.min_depth,
                         max_depth=config.model.max_depth, init_depth=init_depth,
                         layer_scale_init=config.model.layer_scale_init)
+    except ConfigError:
+        raise
     except ValueError as error:  # an unknown encoder, a depth range that cannot hold: the config's
         raise ConfigError(f"model: {str(error).splitlines()[0]}") from None
+
+
+def _check_patch(model: DPTDepthNet, config: RecipeConfig) -> None:
+    """A ViT takes images whose sides its patch divides (eval and export resize to ``data.size``
+    too): another size is refused here, naming the sizes on either side."""
+    size, patch = list(config.data.size), model.patch
+    if all(side % p == 0 for side, p in zip(size, patch, strict=True)):
+        return
+    below = [max(p, side // p * p) for side, p in zip(size, patch, strict=True)]
+    above = [-(-side // p) * p for side, p in zip(size, patch, strict=True)]
+    raise ConfigError(f"{model_key(config)} cannot take data.size={size}: its patch {patch[0]}×{patch[1]} must divide "
+                      f"each side (data.size={below} or {above})")
 
 
 def _own_model(config: RecipeConfig, init_depth: float | None) -> nn.Module:
