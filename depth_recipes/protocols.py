@@ -24,12 +24,18 @@ from .recipes.config import RecipeConfig, dataset_cap
 from .training.data import collate, create_test_dataset
 from .training.runtime import bars_disabled
 
-__all__ = ["Protocol", "protocol_for", "evaluate", "evaluate_all", "predict", "NonFinitePredictionError"]
+__all__ = ["Protocol", "protocol_for", "evaluate", "evaluate_all", "predict", "NonFinitePredictionError",
+           "NonPositivePredictionError"]
 
 
 class NonFinitePredictionError(FloatingPointError):
     """The model predicts NaN or infinite depth: its scores would be meaningless (clamped and
     median-scaled into a constant), so none are given."""
+
+
+class NonPositivePredictionError(NonFinitePredictionError):
+    """The model predicts depth ≤ 0, which no metric depth is: clamped to the smallest depth it
+    would score as a constant (and median scaling divides by it), so none are given."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +83,8 @@ def evaluate(model: nn.Module, dataset, protocol: Protocol, size: tuple[int, int
         The metrics (`METRIC_NAMES`, averaged over images) by name.
 
     Raises:
-        NonFinitePredictionError: the model predicts NaN or infinite depth.
+        NonFinitePredictionError: the model predicts NaN or infinite depth
+            (`NonPositivePredictionError`: depth ≤ 0).
     """
     device = next(model.parameters()).device
     evaluator = DepthEvaluator(cap=protocol.cap, median_scale=protocol.median_scale, crop=protocol.crop,
@@ -91,6 +98,12 @@ def evaluate(model: nn.Module, dataset, protocol: Protocol, size: tuple[int, int
                 f"{desc}: the model predicts non-finite depth ({bad} of {pred.numel()} pixels in images "
                 f"{index * batch_size}-{index * batch_size + len(pred) - 1}); its weights hold NaN or inf (a "
                 "diverged run?), so it is not scored")
+        if not bool((pred > 0).all()):
+            bad = int((pred <= 0).sum())
+            raise NonPositivePredictionError(
+                f"{desc}: the model predicts depth ≤ 0 ({bad} of {pred.numel()} pixels in images "
+                f"{index * batch_size}-{index * batch_size + len(pred) - 1}); depth is positive metres (an own "
+                "model's output: docs/models.md), so it is not scored")
         evaluator.update(pred.cpu(), batch["depth"], valid=batch["valid"])
     return evaluator.compute()
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from depth_recipes.cli import main
 from depth_recipes.pipeline import run_recipe
@@ -53,3 +54,55 @@ def test_a_dpt_model_at_a_size_its_patch_does_not_divide_is_one_line(tmp_path, c
     assert len(err) == 1 and err[0].endswith("model.encoder=test_vit (model.decoder=dpt) cannot take data.size=[40, "
                                              "40]: its patch 16×16 must divide each side (data.size=[32, 32] or "
                                              "[48, 48])"), err
+
+
+NEGATIVE_MODEL = '''
+import torch
+from torch import nn
+
+
+class Negative(nn.Module):
+    """Depth as minus a softplus: never positive, whatever it learns."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(3, 1, 3, padding=1)
+
+    def forward(self, x):
+        return -nn.functional.softplus(self.conv(x))
+
+
+def build():
+    return Negative()
+'''
+
+
+def test_an_own_model_predicting_depth_not_above_zero_is_refused_before_training(tmp_path, capsys):
+    (tmp_path / "negative.py").write_text(NEGATIVE_MODEL)
+    overrides = {**TINY, "model.factory": f"{tmp_path / 'negative.py'}:build"}
+    args = [f"{k}={json.dumps(v)}" for k, v in overrides.items()]
+    assert main(["run", "supervised", "--out", str(tmp_path / "run"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "predicts depth ≤ 0 for a black image" in err[0], err
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()
+
+
+class Zero(torch.nn.Module):
+    """Depth 0 everywhere (a weight that trained to zero): clamped, it would score as a constant."""
+
+    def __init__(self):
+        super().__init__()
+        self.scale = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, x):
+        return x[:, :1] * self.scale
+
+
+@pytest.mark.parametrize("test", ["synthetic/replica", "synthetic/va"])  # intra-dataset, then zero-shot
+def test_depth_not_above_zero_is_not_scored_under_either_protocol(test):
+    from depth_recipes.protocols import NonPositivePredictionError, evaluate_all
+
+    config = create_recipe("supervised", overrides={**TINY, "data.test": [test], "data.test_limit": 2}).config
+    with pytest.raises(NonPositivePredictionError, match=r"eval .*: the model predicts depth ≤ 0 \(2048 of 2048 "
+                                                         r"pixels in images 0-1\); depth is positive metres"):
+        evaluate_all(Zero(), config, progress=False)

@@ -347,6 +347,10 @@ class Trainer:
         if not isinstance(depth, Tensor) or tuple(depth.shape) != wanted:  # the loss compares it to depth maps
             got = tuple(depth.shape) if isinstance(depth, Tensor) else type(depth).__name__
             raise ConfigError(f"{model_key(self.config)} maps a 1×3×H×W image to {got}, not depth shaped {wanted}")
+        if bool((depth <= 0).any()):  # scored, it would be clamped to a constant: refused before training
+            raise ConfigError(f"{model_key(self.config)} predicts depth ≤ 0 for a black image (down to "
+                              f"{float(depth.min()):.3g} m): depth is positive metres (an own model ends in e.g. a "
+                              "softplus or a sigmoid range; docs/models.md)")
 
     def _run_stage(self, index: int, model: nn.Module, dataset: Dataset, position: dict,
                    checkpoint: dict[str, Any] | None) -> None:
