@@ -97,6 +97,9 @@ def _own_model(config: RecipeConfig, init_depth: float | None) -> nn.Module:
         model = build_factory_model(config.model.factory, config.model.factory_args)
     except ValueError as error:  # not importable, not a Module, arguments it does not take
         raise ConfigError(f"Invalid model.factory={config.model.factory}: {error}") from None
+    if not any(p.requires_grad for p in model.parameters()):
+        raise ConfigError(f"Invalid model.factory={config.model.factory}: its model has no trainable parameters "
+                          "(nothing to train)")
     hook = getattr(model, "set_init_depth", None)
     if init_depth is not None and callable(hook):
         hook(float(init_depth))
@@ -114,12 +117,22 @@ def model_key(config: RecipeConfig) -> str:
 
 
 def _batch_errors_named(updates: Iterator[dict], stage: Stage, config: RecipeConfig) -> Iterator[dict]:
-    """A stage's updates, BatchNorm's refusal of a single value per channel (a batch of one image
-    that reaches a 1 × 1 feature map) turned into a ConfigError naming the batch size."""
+    """A stage's updates, the config's mistakes that only training meets turned into one-line
+    ConfigErrors: BatchNorm's refusal of a single value per channel (a batch of one image that
+    reaches a 1 × 1 feature map), naming the batch size; an own model whose output carries no
+    gradient, or has another shape in train mode than in eval mode, naming the factory."""
     try:
         yield from updates
-    except ValueError as error:
-        if "Expected more than 1 value per channel when training" not in str(error):
+    except (RuntimeError, ValueError) as error:
+        text = str(error)
+        if config.model.factory is not None and "does not require grad" in text:
+            raise ConfigError(f"{model_key(config)}: its output carries no gradient to its parameters (detached, "
+                              "or computed under no_grad), so nothing trains") from error
+        if config.model.factory is not None and "pred and gt differ in shape" in text:
+            raise ConfigError(f"{model_key(config)} in train mode gives depth of another shape than in eval mode "
+                              f"({text.splitlines()[0].partition(': ')[2]}): its output must be B × 1 × H × W in "
+                              "both (docs/models.md)") from error
+        if "Expected more than 1 value per channel when training" not in text:
             raise
         section = stage.section
         halves = " (maml trains on its support and query halves)" if stage.kind == "fomaml" else ""
