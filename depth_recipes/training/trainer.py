@@ -97,9 +97,6 @@ def _own_model(config: RecipeConfig, init_depth: float | None) -> nn.Module:
         model = build_factory_model(config.model.factory, config.model.factory_args)
     except ValueError as error:  # not importable, not a Module, arguments it does not take
         raise ConfigError(f"Invalid model.factory={config.model.factory}: {error}") from None
-    if not any(p.requires_grad for p in model.parameters()):
-        raise ConfigError(f"Invalid model.factory={config.model.factory}: its model has no trainable parameters "
-                          "(nothing to train)")
     hook = getattr(model, "set_init_depth", None)
     if init_depth is not None and callable(hook):
         hook(float(init_depth))
@@ -245,6 +242,9 @@ class Trainer:
                              self.config.model.max_depth * 0.99)
         model = build_model(self.config, init_depth).to(self.device)
         self._dry_run(model)
+        if not any(p.requires_grad for p in model.parameters()):  # an own model's: DepthNet's always train
+            raise ConfigError(f"Invalid {model_key(self.config)}: its model has no trainable parameters (nothing to "
+                              "train)")
         if self.rank == 0:
             self.run.write_config(self.config)
             self.run.record_machine({**machine_info(self.device), "resumed": checkpoint is not None,
