@@ -222,6 +222,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(tables.read_text(), end="")
         return status
     elif args.command == "demo":
+        if not args.out.strip():  # Path("") is the current directory
+            raise ConfigError(f"Invalid --out {args.out!r}: name the demo's folder (default runs/demo)")
         print(run_demo(args.out))
         print(f"\nreport: {Path(args.out) / 'report.html'}; tables: {Path(args.out) / 'tables.md'}")
     elif args.command == "nerf":
@@ -236,6 +238,11 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 
 def _export_pointcloud(args: argparse.Namespace) -> None:
+    if not args.out.strip():
+        raise ConfigError(f"Invalid --out {args.out!r}: name the .ply file to write (e.g. --out cloud.ply)")
+    if Path(args.out).is_dir():
+        raise ConfigError(f"Invalid --out {args.out}: a folder; name the .ply file to write in it (e.g. --out "
+                          f"{Path(args.out) / 'cloud.ply'})")
     config, weights = _model_config(args.run, args.overrides, args.data)
     dataset = create_test_dataset(config, args.data)
     if not 0 <= args.index < len(dataset):

@@ -30,6 +30,23 @@ overrides: {data.size: [32, 32], device: cpu, train.epochs: 1}
 """
 
 
+def _run_folder(name: str = "run"):
+    """A finished run folder of an untrained test_resnet (config.yaml, model.safetensors)."""
+    def setup(tmp: Path) -> None:
+        import torch
+
+        from depth_recipes.training import RunFolder, build_model
+
+        recipe = create_recipe("supervised", overrides={"model.encoder": "test_resnet", "data.size": [32, 32],
+                                                        "data.test": ["synthetic/va"], "device": "cpu"})
+        (tmp / name).mkdir(parents=True)
+        folder = RunFolder(tmp / name)
+        folder.write_config(recipe.config)
+        torch.manual_seed(0)
+        folder.write_weights(build_model(recipe.config), recipe.config)
+    return setup
+
+
 def _file(name: str, text: str | bytes):
     def setup(tmp: Path) -> None:
         path = tmp / name
@@ -83,6 +100,11 @@ CASES = [
      lambda tmp: (_file("run/results.json", "")(tmp), _file("run/model.safetensors", b"\x08")(tmp)),
      "{tmp}/run/model.safetensors cannot be read"),
     ("eval of a folder without config", ["eval", "{tmp}", "--data", "synthetic/va"], None, "is not a run folder"),
+    ("demo --out ''", ["demo", "--out", ""], None, "Invalid --out '': name the demo's folder"),
+    ("export-pointcloud --out ''", ["export-pointcloud", "{tmp}/run", "--data", "synthetic/va", "--out", ""],
+     _run_folder(), "Invalid --out '': name the .ply file to write"),
+    ("export-pointcloud --out a folder", ["export-pointcloud", "{tmp}/run", "--data", "synthetic/va", "--out",
+                                          "{tmp}/run"], _run_folder(), "Invalid --out {tmp}/run: a folder"),
     ("loader option the loader does not take", ["run", "supervised", "--out", "{tmp}/run", *T,
                                                 "data.options={synthetic/replica: {colour: red}}"], None,
      "synthetic/replica's loader takes no 'colour'"),

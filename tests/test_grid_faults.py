@@ -309,6 +309,7 @@ def test_a_second_driver_on_the_same_out_is_refused(cells, tmp_path, monkeypatch
     capsys.readouterr()
     assert main(["ablate", str(grid), "--out", str(out), "--threads", "1"]) == 0  # the lock is free again
     assert main(["ablate", str(grid), "--out", str(out), "--threads", "1"]) == 0  # and a finished driver left it
+    assert not (out / ".ablate.lock").exists()  # removed as it is let go: an archived grid keeps none
 
 
 # ---- the model axis: timm names and own models --------------------------------------------------

@@ -61,24 +61,34 @@ LOCK_NAME = ".ablate.lock"
 def grid_lock(out: Path) -> Iterator[None]:
     """Hold ``out``'s driver lock (`LOCK_NAME`) or refuse at once (RunFolderError, naming the
     holder): a second driver on the folder would start the cells the first one trains and rewrite
-    its outputs under it."""
+    its outputs under it. The file is removed when the lock is let go (an archived grid keeps none)."""
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / LOCK_NAME, "a+") as handle:
+    path = out / LOCK_NAME
+    while True:
+        handle = open(path, "a+")  # noqa: SIM115 (held until the lock is let go)
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             handle.seek(0)
             holder = handle.read().strip() or "another process"
-            raise RunFolderError(f"{out} is in use by another ablate ({holder}, lock {out / LOCK_NAME}); wait for it "
-                                 "to end or choose another --out") from None
+            handle.close()
+            raise RunFolderError(f"{out} is in use by another ablate ({holder}, lock {path}); wait for it to end or "
+                                 "choose another --out") from None
+        try:  # the file a driver that let go removed is not the lock any more: take the new one
+            if os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        handle.close()
+    try:
         handle.seek(0)
         handle.truncate()
         handle.write(f"pid {os.getpid()}\n")
         handle.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+        handle.close()  # lets go of the lock
 
 
 def _names(cells: list, shown: int = 5) -> str:
