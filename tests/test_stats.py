@@ -236,3 +236,72 @@ def test_the_verdict_says_rules_out_exactly_where_the_interval_excludes_the_pape
     assert ("rules out the paper's Δ" in said) == (paper is not None and not covers_paper)
     assert ("cannot rule out the paper's Δ" in said) == (covers_zero and covers_paper)
     assert ("no difference shown" in said) == (covers_zero and not covers_paper)
+
+
+# ---- the grids' tables say what their intervals say ---------------------------------------------
+def summary_of(treated_change: list[float], paper: float | None) -> tuple[str, object]:
+    """summarize()'s sentence for a 5-seed AbsRel comparison whose per-seed changes (in % of the
+    baseline) are ``treated_change``, and the comparison's statistics."""
+    from depth_recipes.ablate.tables import ablation_table, summarize
+
+    metrics = (("abs_rel", "AbsRel", 1.0),)
+    base = {s: {"abs_rel": 0.30} for s in range(5)}
+    treated = {s: {"abs_rel": 0.30 * (1 + change / 100)} for s, change in enumerate(treated_change)}
+    _, cells = ablation_table({"dsl": base, "meta": treated}, [("meta", "dsl")], metrics)
+    return summarize("meta vs dsl", cells["meta vs dsl"], metrics, paper=paper), cells["meta vs dsl"][0]
+
+
+@pytest.mark.parametrize(("changes", "paper", "says", "never"), [
+    ([-9.0, 12.0, -3.0, 8.0, 2.0], -4.3, "not shown: cannot rule out the paper's Δ (-4.3 %), nor no difference",
+     "rules out the"),
+    ([0.5, 1.5, -0.5, 2.0, 1.0], -7.4, "no difference shown; rules out the paper's Δ (-7.4 %)", "cannot"),
+    ([0.5, 1.5, -0.5, 2.0, 1.0], None, "no difference shown", "paper"),
+    ([3.0, 4.0, 5.0, 3.5, 4.5], -4.3, "AbsRel is higher, and the difference survives Holm's adjustment; "
+                                      "rules out the paper's Δ (-4.3 %)", "cannot"),
+    ([-9.0, -11.0, -10.0, -10.5, -9.5], -12.7, "AbsRel is lower, and the difference survives Holm's adjustment, "
+                                               "by less than the paper's Δ (-12.7 %); rules out", "cannot"),
+    ([-3.0, -6.0, -12.0, -1.0, -8.0], -4.3, "lower", "rules out"),
+    ([-3.0, -6.0, -12.0, -1.0, -8.0], -4.3, "the paper's Δ (-4.3 %) lies inside the interval", "cannot"),
+])
+def test_a_table_s_summary_says_what_its_interval_says_about_zero_and_the_paper(changes, paper, says, never):
+    said, cell = summary_of(changes, paper)
+    assert says in said and never not in said, said
+    c = cell.stats
+    low, high = c.change(c.ci_low), c.change(c.ci_high)
+    assert ("rules out the paper's Δ" in said) == (paper is not None and not low <= paper <= high)
+    assert ("lower" in said or "higher" in said) == (not low <= 0 <= high)
+    assert f"80 % power at ±{c.change(c.detectable()):.1f} %" in said
+
+
+def test_grid_tables_compare_with_the_paper_where_the_grid_runs_its_comparison():
+    from depth_recipes.ablate import load_grid
+    from depth_recipes.ablate.tables import paper_delta
+
+    tables23 = load_grid(ROOT / "examples" / "grids" / "bench_tables23.yaml")
+    hm3d, va = "synthetic/hm3d", "synthetic/va"
+    assert paper_delta(tables23, "meta_init", "dsl", hm3d, va) == pytest.approx(100 * (0.163 - 0.176) / 0.176)
+    assert paper_delta(tables23, "meta_init", "dsl_matched", hm3d, va) is None  # the paper has no matched DSL
+    assert paper_delta(tables23, "meta_init", "dsl", hm3d, hm3d) is None  # nor an HM3D -> HM3D row
+    table1 = load_grid(ROOT / "examples" / "grids" / "bench_table1.yaml")
+    assert paper_delta(table1, "meta_only", "dsl", hm3d, va) == pytest.approx(100 * (0.369 - 0.456) / 0.456)
+    precision = load_grid(ROOT / "examples" / "grids" / "precision_pilot.yaml")
+    assert all(paper_delta(precision, t, b, hm3d, va) is None for t, b in precision.comparisons)  # bf16 vs fp32
+
+
+def test_the_archived_tables_state_the_verdict_of_their_intervals():
+    # docs/grids/bench_tables23/tables.md, regenerated from its results.csv, says for each zero-shot
+    # +Meta vs DSL what its paired-t interval says about 0 and the paper's Δ.
+    from depth_recipes.ablate.forest import PAPER_ABS_REL, paper_change, read_results, scores
+
+    grid = ROOT / "docs" / "grids" / "bench_tables23"
+    text, rows = (grid / "tables.md").read_text(), read_results(grid)
+    for test in ("va", "nyu", "replica"):
+        key = ("synthetic/hm3d", f"synthetic/{test}")
+        a, b = (scores(rows, m, encoder="resnet18", train=key[0], test=key[1]) for m in ("meta_init", "dsl"))
+        c = paired_comparison(a, b, metric="abs_rel")
+        paper = paper_change(*PAPER_ABS_REL["tables23"][key])
+        section = text.split(f"### synthetic/hm3d → synthetic/{test} ")[1].split("###")[0]
+        [line] = [s for s in section.splitlines() if s.startswith("* resnet18 +Meta (Algorithm 1) vs DSL:")]
+        assert f"over {c.n} paired seeds" in line
+        assert c.verdict(paper).split(" (")[0].split(";")[0].split(",")[0] in line
+        assert ("rules out the paper's Δ" in line) == ("rules out" in c.verdict(paper).replace("cannot rule out", ""))

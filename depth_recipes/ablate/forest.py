@@ -1,4 +1,4 @@
-"""Forest plots of a grid's paired comparisons: each Δ AbsRel (%) with its 95 % bootstrap interval.
+"""Forest plots of a grid's paired comparisons: each Δ AbsRel (%) with its 95 % paired-t interval.
 
 A row is one (encoder, train → test) comparison of a treated method with its baseline, computed
 from a grid's ``results.csv`` by `depth_recipes.ablate.tables.compare_methods`, the function
@@ -126,7 +126,7 @@ def forest_rows(rows: Sequence[Mapping[str, str]], treated: str, baseline: str, 
 def forest_figure(panels: Sequence[ForestRow] | Mapping[str, Sequence[ForestRow]], *,
                   xlabel: str = "Δ AbsRel, % of the baseline (lower is better)",
                   width: float = 12.0, row_height: float = 0.165) -> Figure:
-    """A forest plot: per row the mean paired Δ (dot), its 95 % bootstrap interval (bar), the
+    """A forest plot: per row the mean paired Δ (dot), its 95 % paired-t interval (bar), the
     value as text, and the paper's Δ (red diamond) where the row has one. ``panels``: rows, or
     ``{panel title: rows}`` drawn side by side on shared rows (matched by group and label, in
     the first panel's order; a row missing from a panel is left empty there)."""
@@ -179,7 +179,7 @@ def forest_figure(panels: Sequence[ForestRow] | Mapping[str, Sequence[ForestRow]
             label.set_fontweight("bold")
     axes[0].set_ylim(min(y.values()) - 0.7, 0.7)
     handles = [Line2D([], [], color=ink, marker="o", markersize=4.5, linewidth=1.6,
-                      label="ours: mean paired Δ over the seeds, 95 % bootstrap interval"),
+                      label="ours: mean paired Δ over the seeds, 95 % paired-t interval"),
                Line2D([], [], color=grey, marker="o", markersize=4.5, linewidth=1.6,
                       label="intra-dataset: the learning gate fails, not evidence"),
                Line2D([], [], color=red, marker="D", markersize=4.5, linewidth=0, label="the paper's Δ")]

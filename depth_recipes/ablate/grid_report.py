@@ -79,7 +79,7 @@ def write_report(grid: Grid, out: Path, state: GridState | None = None) -> Path:
                          + ".", None))
     forest = _forest(grid, out)
     if forest is not None:
-        sections.append(("Effects", "Each comparison's paired Δ AbsRel with its 95 % bootstrap interval, per train → "
+        sections.append(("Effects", "Each comparison's paired Δ AbsRel with its 95 % paired-t interval, per train → "
                          f"test pair (grey: intra-dataset). {COMPARISON_NOTE}.", forest))
     for number, entry in enumerate(grid_tables(grid, out, state=state)):
         absolute, change = table_captions(entry, 2 * number + 1)

@@ -14,9 +14,10 @@ from ..gates import GATES, constant_scores
 from ..reporting import ERROR_VARIANCE, TABLE_METRICS, Table, delta_header, format_values
 from ..stats import PairedComparison, holm, paired_comparison
 from .collect import GridState, cell_folder, grid_state
-from .schema import Cell, Grid
+from .schema import TREATED_RECIPES, Cell, Grid
 
 __all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "delta_table", "grid_tables",
+           "paper_delta",
            "unfinished_lines", "write_tables", "COMPARISON_NOTE"]
 
 ALPHA = 0.05
@@ -24,8 +25,8 @@ MIN_PAIRS = 3  # the fewest paired seeds a summary draws a conclusion from
 # What the Δ cells mean, for the tables' captions (it changes with compare_methods).
 COMPARISON_NOTE = ("Δ: the treated method's mean paired difference from its baseline over the seeds both ran "
                    "(a seed's runs share initialisation and data order), in % of the baseline's mean (δ: in "
-                   "percentage points), with its 95 % bootstrap interval; * : paired t-test p < 0.05 after Holm's "
-                   "adjustment over the table's Δ cells")
+                   "percentage points), with its 95 % paired-t interval (the paired t-test's: it excludes 0 where "
+                   "p < 0.05); * : paired t-test p < 0.05 after Holm's adjustment over the table's Δ cells")
 """What the tables' Δ cells mean, for their captions."""
 
 Runs = Mapping[int, Mapping[str, float]]  # {seed: metrics} of one method on one (encoder, train → test)
@@ -106,24 +107,50 @@ def delta_table(cells: Mapping[str, Sequence[Comparison]],
     return table
 
 
-def summarize(label: str, comparisons: Sequence[Comparison], metrics: Sequence[tuple[str, str, float]]) -> str:
-    """One sentence on a comparison's AbsRel cell, saying how sure it is."""
+def summarize(label: str, comparisons: Sequence[Comparison], metrics: Sequence[tuple[str, str, float]],
+              paper: float | None = None) -> str:
+    """One sentence on a comparison's AbsRel cell, saying how sure it is: what its interval says
+    about zero and, where given, about ``paper`` (the paper's Δ, in % of the baseline), in the
+    words of `depth_recipes.stats.verdict`; Holm's adjustment; the sign-flip p; and the smallest
+    difference the comparison detects with 80 % power."""
     index = [k for k, _, _ in metrics].index("abs_rel")
     cell = comparisons[index]
     c = cell.stats
     if c.n < 2 or c.p_t is None:
         return f"{label}: AbsRel {cell} from {c.n} pair(s): no interval, so no conclusion."
-    if c.n < MIN_PAIRS:  # two pairs' bootstrap interval is only the span of their two differences
+    if c.n < MIN_PAIRS:  # two pairs: the interval is 12.7 (t with 1 degree of freedom) standard errors wide
         return f"{label}: AbsRel {cell} from {c.n} pairs: too few for the interval to mean much, so no conclusion."
+    words = c.verdict(paper)
+    if paper is not None:
+        words = words.replace("the paper's Δ", f"the paper's Δ ({paper:+.1f} %)", 1).replace(
+            " (nor no difference)", ", nor no difference")
+    side = "lower" if c.ci_high < 0 else "higher"
     if cell.significant:
-        word = "lower" if c.mean_diff < 0 else "higher"
-        verdict = f"AbsRel is {word}, and the difference survives Holm's adjustment (p = {cell.p_holm:.3f})"
+        verdict = f"AbsRel is {side}, and the difference survives Holm's adjustment{words[len(side):]}"
     elif c.excludes_zero():
-        verdict = ("the interval excludes zero, but not after Holm's adjustment over the table "
-                   f"(p = {cell.p_holm:.2f}): suggestive, not shown")
+        verdict = f"the interval says {words}, but not after Holm's adjustment over the table: suggestive"
     else:
-        verdict = f"the interval includes zero (p = {cell.p_holm:.2f} after Holm): no difference shown at this power"
-    return f"{label}: AbsRel {cell} over {c.n} paired seeds; {verdict}."
+        verdict = words
+    detectable = c.detectable()
+    power = "" if detectable is None else f"; 80 % power at ±{c.change(detectable):.1f} {c.unit}"
+    perm = "" if c.p_perm is None else f", sign-flip p = {c.p_perm:.2f}"
+    holm = "p < 0.001" if cell.p_holm is not None and cell.p_holm < 0.001 else f"p = {cell.p_holm:.3f}"
+    return f"{label}: AbsRel {cell} over {c.n} paired seeds; {verdict}. {holm} after Holm{perm}{power}."
+
+
+def paper_delta(grid: Grid, treated: str, baseline: str, train: str, test: str) -> float | None:
+    """The paper's AbsRel Δ (% of its baseline) for the grid's ``treated`` vs ``baseline`` on
+    ``train`` → ``test``, where the grid runs the paper's comparison there: meta_only (Table 1) or
+    meta_init (Tables 2-3) as the paper runs them against plain DSL
+    (`depth_recipes.ablate.forest.PAPER_ABS_REL`); None elsewhere (a compute-matched DSL, a
+    variant with its own overrides, a pair the paper does not report)."""
+    from .forest import PAPER_ABS_REL, paper_change
+
+    t, b = grid.method(treated), grid.method(baseline)
+    if t.recipe not in TREATED_RECIPES or t.overrides or b.recipe != "supervised" or b.overrides or b.match:
+        return None
+    values = PAPER_ABS_REL["table1" if t.recipe == "meta_only" else "tables23"].get((train, test))
+    return None if values is None else paper_change(*values)
 
 
 @dataclass(frozen=True)
@@ -164,6 +191,7 @@ def grid_tables(grid: Grid, out: Path, *, constants: bool = True, state: GridSta
         for test in grid.test:
             rows: dict[str, dict[int, dict]] = {}
             comparisons, baselines = [], []
+            papers: dict[str, float | None] = {}
             protocol = ""
             for encoder in encoders:
                 prefix = f"{encoder} " if len(encoders) > 1 else ""
@@ -178,13 +206,15 @@ def grid_tables(grid: Grid, out: Path, *, constants: bool = True, state: GridSta
                 comparisons += [(prefix + grid.method(t).label, prefix + grid.method(b).label,
                                  f"{prefix}{grid.method(t).label} vs {grid.method(b).label}")
                                 for t, b in grid.comparisons]
+                papers.update({f"{prefix}{grid.method(t).label} vs {grid.method(b).label}":
+                               paper_delta(grid, t, b, train, test) for t, b in grid.comparisons})
                 baselines.append(prefix + grid.methods[0].label)
             if any(rows.values()):
                 kind = "intra-dataset: no scaling" if protocol == "intra" else \
                     "zero-shot cross-dataset: median scaling, 10 m cap"
                 constant = reference.get(test)
                 table, cells = ablation_table(rows, comparisons, metrics, constant)
-                summary = [summarize(label, row, metrics) for label, row in cells.items()]
+                summary = [summarize(label, row, metrics, papers.get(label)) for label, row in cells.items()]
                 if constant is not None:
                     summary.append(_gates(rows, baselines, protocol, constant))
                 tables.append(GridTable(protocol, f"{train} → {test} ({kind})", table, delta_table(cells, metrics),
@@ -280,5 +310,5 @@ def table_captions(entry: GridTable, number: int) -> tuple[str, str]:
     """One-sentence captions of an entry's two tables, numbered ``number`` and ``number + 1``."""
     pair = entry.heading.split(" (")[0]
     return (f"**Table {number}.** {pair}: each method's mean ± std over its seeds (n).",
-            f"**Table {number + 1}.** {pair}: each comparison's paired Δ with its 95 % bootstrap interval "
+            f"**Table {number + 1}.** {pair}: each comparison's paired Δ with its 95 % paired-t interval "
             "(* Holm-adjusted p < 0.05).")

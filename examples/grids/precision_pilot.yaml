@@ -2,6 +2,8 @@
 # preset=bench in fp32 and in bf16 autocast, 5 seeds paired by seed, scored on the synthetic
 # presets' validation split (data.test_split: val; never the test sets). bf16 is adopted for the
 # bench protocol only if its paired AbsRel difference is within ±2 % with its interval inside ±3 %.
+# Its interval is the paired-t 95 % interval (docs/protocol.md, "The statistics"); with it neither
+# method meets the rule at 5 seeds (DSL's reaches -4.0 % on Replica), so the protocol stays fp32.
 #
 #   depth-recipes ablate examples/grids/precision_pilot.yaml --out runs/precision_pilot --workers 2
 name: "Precision pilot (bench protocol, val split): fp32 vs bf16 autocast"
