@@ -134,8 +134,20 @@ def _model_config(run: str, overrides: Sequence[str], data: str):
         saved, recipe, weights = _stored_model_keys(path), "supervised", path
     else:
         raise ConfigError(f"No run folder or weights file at {path}")
+    _check_dpt_size(path, saved, user)
     config = create_recipe(recipe, overrides={**saved, **user, "data.test": [data]}).config
     return config, weights
+
+
+def _check_dpt_size(path: Path, saved: dict, user: dict) -> None:
+    """Refuse a DPT run at a data.size other than its training one: its position embedding holds
+    that size's patch grid, so the weights load into no model built for another size."""
+    trained, asked = saved.get("data.size"), user.get("data.size")
+    if saved.get("model.decoder") != "dpt" or trained is None or asked is None or list(asked) == list(trained):
+        return
+    raise ConfigError(f"{path} is a DPT model (model.encoder={saved.get('model.encoder')}) trained at data.size="
+                      f"{list(trained)}: its position embedding is built for that size, so it is evaluated at "
+                      f"data.size={list(trained)} only (drop data.size={list(asked)})")
 
 
 def _stored_model_keys(path: Path) -> dict:

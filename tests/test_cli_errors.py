@@ -47,6 +47,21 @@ def _run_folder(name: str = "run"):
     return setup
 
 
+def _dpt_run(name: str = "dpt"):
+    """A finished run folder of an untrained two-block ViT-Tiny DPT trained at 32 × 32."""
+    def setup(tmp: Path) -> None:
+        from depth_recipes.training import RunFolder, build_model
+
+        recipe = create_recipe("supervised", overrides={
+            "model.decoder": "dpt", "model.encoder": "vit_tiny_patch16_224", "model.encoder_args": {"depth": 2},
+            "model.pretrained": False, "data.size": [32, 32], "data.test": ["synthetic/va"], "device": "cpu"})
+        (tmp / name).mkdir(parents=True)
+        folder = RunFolder(tmp / name)
+        folder.write_config(recipe.config)
+        folder.write_weights(build_model(recipe.config), recipe.config)
+    return setup
+
+
 def _file(name: str, text: str | bytes):
     def setup(tmp: Path) -> None:
         path = tmp / name
@@ -105,6 +120,12 @@ CASES = [
      _run_folder(), "Invalid --out '': name the .ply file to write"),
     ("export-pointcloud --out a folder", ["export-pointcloud", "{tmp}/run", "--data", "synthetic/va", "--out",
                                           "{tmp}/run"], _run_folder(), "Invalid --out {tmp}/run: a folder"),
+    ("DPT run at another size", ["eval", "{tmp}/dpt", "--data", "synthetic/va", "data.size=[48,48]"], _dpt_run(),
+     "trained at data.size=[32, 32]: its position embedding is built for that size, so it is evaluated at "
+     "data.size=[32, 32] only (drop data.size=[48, 48])"),
+    ("DPT weights file at another size", ["export-pointcloud", "{tmp}/dpt/model.safetensors", "--data",
+                                          "synthetic/va", "--out", "{tmp}/x.ply", "data.size=[48,48]"], _dpt_run(),
+     "{tmp}/dpt/model.safetensors is a DPT model (model.encoder=vit_tiny_patch16_224) trained at data.size=[32, 32]"),
     ("loader option the loader does not take", ["run", "supervised", "--out", "{tmp}/run", *T,
                                                 "data.options={synthetic/replica: {colour: red}}"], None,
      "synthetic/replica's loader takes no 'colour'"),

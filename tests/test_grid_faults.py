@@ -125,7 +125,7 @@ def test_yaml_words_for_booleans_are_refused_for_error_variance(tmp_path, word):
 
 @pytest.mark.parametrize("text, message", [
     ("name: x\nmethods: [supervised\ntest: [synthetic/va]\n",
-     "expected ',' or ']', but got ':' at line 3, column 5, while parsing a flow sequence (from line 2)"),
+     "expected ',' or ']', but got ':' at line 3, column 5 (while parsing a flow sequence from line 2)"),
     ("name: x\nseeds: [0]\nname: y\n", "duplicate key 'name' at line 3, column 1"),
 ])
 def test_a_grid_files_yaml_error_names_what_and_where(tmp_path, text, message):

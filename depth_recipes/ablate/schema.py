@@ -24,7 +24,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
 from ..recipes import compute_matched_overrides, create_recipe, list_recipes
-from ..recipes.config import ConfigError, flatten_overrides
+from ..recipes.config import ConfigError, _yaml_problem, flatten_overrides
 
 __all__ = ["GridError", "GridSpec", "MethodSpec", "CellSpec", "CompareSpec", "Method", "Cell", "Grid",
            "TREATED_RECIPES", "parse_grid", "load_grid"]
@@ -493,20 +493,6 @@ def _check_boolean_words(text: str, where: str) -> None:
             raise GridError(f"{where}: {key_node.value} must be true or false, got {value_node.value!r}")
 
 
-def yaml_problem(error: yaml.YAMLError) -> str:
-    """A YAML error in one line: what is wrong, where (line and column) and in what (PyYAML's
-    first line alone is only the context, such as "while parsing a flow sequence")."""
-    problem = getattr(error, "problem", None)
-    if not problem:
-        return str(error).splitlines()[0] if str(error) else type(error).__name__
-    mark = getattr(error, "problem_mark", None)
-    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-    context = getattr(error, "context", None)
-    opened = getattr(error, "context_mark", None)
-    started = f" (from line {opened.line + 1})" if context and opened is not None else ""
-    return f"{problem}{where}" + (f", {context}{started}" if context else "")
-
-
 def load_grid(path: str | os.PathLike) -> Grid:
     """Parse a grid YAML file (docs/ablation.md)."""
     path = Path(path)
@@ -517,5 +503,5 @@ def load_grid(path: str | os.PathLike) -> Grid:
         source = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
         _check_boolean_words(text, str(path))
     except yaml.YAMLError as error:
-        raise GridError(f"Could not parse {path}: {yaml_problem(error)}") from None
+        raise GridError(f"Could not parse {path}: {_yaml_problem(error)}") from None
     return parse_grid(source, str(path))
