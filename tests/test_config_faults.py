@@ -154,3 +154,14 @@ def test_an_override_mapping_without_spaces_says_yaml_needs_them(capsys):
     status, line = shown(capsys, "supervised", "data.options={synthetic/replica:{environments:3}}")
     assert status == 2 and "found unexpected ':' at line 1, column 19" in line
     assert "YAML needs a space after each ':' of a mapping: {a: 1}" in line
+
+
+@pytest.mark.parametrize("override, message", [
+    ("model.encoder=resnet1800", "Invalid model.encoder: Unknown encoder 'resnet1800'; close timm names: ['resnet18'"),
+    ("model.factory=no_such_package_xyz.nets:build",
+     "Invalid model.factory=no_such_package_xyz.nets:build: cannot import no_such_package_xyz.nets"),
+    ("model.factory=examples.own_model:missing", "examples.own_model has no 'missing'"),
+])
+def test_show_refuses_a_model_run_could_not_build(capsys, override, message):
+    status, line = shown(capsys, "supervised", override)
+    assert status == 2 and message in line

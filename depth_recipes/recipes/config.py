@@ -316,6 +316,17 @@ def _check_encoder_args(args: Mapping[str, Any], encoder: str) -> None:
                                   f"argument{hint}")
 
 
+def _check_encoder(name: str) -> None:
+    """``model.encoder`` is a timm architecture (``resnet50.a1_in1k``: architecture.tag), as the
+    run's model builder requires: a typo is refused at show, naming the closest names."""
+    import timm
+
+    if not timm.is_model(name.split(".")[0]):
+        close = difflib.get_close_matches(name, timm.list_models(), n=5)
+        raise ConfigError(f"Invalid model.encoder: Unknown encoder {name!r}; close timm names: {close} "
+                          "(timm.list_models() lists all)")
+
+
 def _check_model(model: ModelConfig) -> None:
     """The model keys that go together: a factory builds the whole model, so DepthNet's own keys are refused."""
     if model.factory is None:
@@ -324,12 +335,19 @@ def _check_model(model: ModelConfig) -> None:
                               "is set")
         if model.encoder_args and model.decoder != "dpt":
             raise ConfigError("Invalid model.encoder_args: they apply to model.decoder=dpt (timm ViTs)")
+        _check_encoder(model.encoder)
         _check_encoder_args(model.encoder_args, model.encoder)
         return
     module, colon, function = model.factory.partition(":")
     if not colon or not module.strip() or not all(part.isidentifier() for part in function.split(".")):
         raise ConfigError(f"Invalid model.factory: {model.factory!r} (expected 'package.module:function' or "
                           "'path/to/file.py:function')")
+    from ..models import load_factory
+
+    try:
+        load_factory(model.factory)  # imported, not called: its module, file and function exist
+    except ValueError as error:
+        raise ConfigError(f"Invalid model.factory={model.factory}: {error}") from None
     foreign = {"model.decoder": model.decoder != "monodepth2", "model.pretrained": model.pretrained,
                "model.pretrained_path": model.pretrained_path is not None,
                "model.layer_scale_init": model.layer_scale_init is not None,
