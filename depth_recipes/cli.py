@@ -9,6 +9,7 @@ Progress lines of the library (``logging``, INFO) go to stderr.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import errno
 import json
 import logging
@@ -27,11 +28,11 @@ from .geometry import backproject, write_ply
 from .pipeline import run_recipe
 from .protocols import NonFinitePredictionError, evaluate_all, predict
 from .recipes import create_recipe, list_recipes, recipe_description
-from .recipes.config import ConfigError, config_from_yaml, flatten_overrides, load_yaml_overrides, parse_overrides
+from .recipes.config import ConfigError, flatten_overrides, load_yaml_overrides, parse_overrides
 from .reporting import metrics_table
 from .standin import StandinError, add_pretrain_encoder_parser, run_pretrain_encoder
 from .training import RunFolder, build_model, create_test_dataset, load_weights, run_weights, shutdown_distributed
-from .training.run_folder import WeightsFileError
+from .training.run_folder import WeightsFileError, assumed_config_note, stored_run_config
 
 __all__ = ["main", "EXPECTED_ERRORS"]
 
@@ -110,8 +111,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _model_config(run: str, overrides: Sequence[str], data: str):
-    """(config, weights path) of a run folder or a weights file, ``data`` as its test set; notes
-    on stderr where an unfinished folder's checkpoint is scored or the run's test_limit reused."""
+    """(config, weights path, note) of a run folder or a weights file, ``data`` as its test set;
+    notes on stderr where an unfinished folder's checkpoint is scored or the run's test_limit
+    reused; for a weights file, the note of the config it assumed (`_load_model` prints it)."""
     path = Path(run)
     user = parse_overrides(overrides)
     if path.is_dir():
@@ -130,47 +132,38 @@ def _model_config(run: str, overrides: Sequence[str], data: str):
         if saved.get("data.test_limit") is not None and "data.test_limit" not in user:
             print(f"note: the run's data.test_limit={saved['data.test_limit']} is reused (pass "
                   "data.test_limit=null for the whole test set)", file=sys.stderr)
-    elif path.is_file():
-        saved, recipe, weights = _stored_model_keys(path), "supervised", path
+    elif path.is_file():  # scored as its folder would be: the run's config stored with the weights
+        stored, weights = stored_run_config(path), path
+        saved = {} if stored is None else flatten_overrides(dataclasses.asdict(stored))
+        recipe = saved.pop("recipe", "supervised")
     else:
         raise ConfigError(f"No run folder or weights file at {path}")
-    _check_dpt_size(path, saved, user)
     config = create_recipe(recipe, overrides={**saved, **user, "data.test": [data]}).config
-    return config, weights
+    _check_dpt_size(path, saved, config)
+    note = f"note: {assumed_config_note(path, stored, config, data)}" if path.is_file() else None
+    return config, weights, note
 
 
-def _check_dpt_size(path: Path, saved: dict, user: dict) -> None:
+def _load_model(config, weights: Path, note: str | None):
+    """The model of `_model_config`'s config with its weights; then its note on stderr (after the
+    weights load: a file that cannot be read is one line, the error)."""
+    model = load_weights(build_model(config), weights)
+    if note:
+        print(note, file=sys.stderr)
+    return model
+
+
+def _check_dpt_size(path: Path, saved: dict, config) -> None:
     """Refuse a DPT run at a data.size other than its training one: its position embedding holds
-    that size's patch grid, so the weights load into no model built for another size."""
-    trained, asked = saved.get("data.size"), user.get("data.size")
-    if saved.get("model.decoder") != "dpt" or trained is None or asked is None or list(asked) == list(trained):
+    that size's patch grid, so the weights load into no model built for another size (a size the
+    patch does not divide is refused by `build_model` first, naming the sizes it takes)."""
+    trained, asked = saved.get("data.size"), list(config.data.size)
+    if config.model.decoder != "dpt" or trained is None or asked == list(trained):
         return
+    build_model(config)
     raise ConfigError(f"{path} is a DPT model (model.encoder={saved.get('model.encoder')}) trained at data.size="
                       f"{list(trained)}: its position embedding is built for that size, so it is evaluated at "
-                      f"data.size={list(trained)} only (drop data.size={list(asked)})")
-
-
-def _stored_model_keys(path: Path) -> dict:
-    """The model keys (``model.*``, ``data.size``) of the config a run stored in a weights file
-    (model.safetensors' metadata, a checkpoint's ``config``), so that it builds the model it holds
-    (a DPT head, an own model's factory); {} for a plain state_dict. Overrides go on top."""
-    import dataclasses
-
-    from safetensors import safe_open
-
-    try:
-        if path.suffix == ".safetensors":
-            with safe_open(str(path), "pt") as f:
-                text = json.loads((f.metadata() or {}).get("run", "{}")).get("config")
-        else:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            text = state.get("config") if isinstance(state, dict) else None
-    except Exception:  # unreadable: load_weights says so, naming the file
-        return {}
-    if not isinstance(text, str):
-        return {}
-    flat = flatten_overrides(dataclasses.asdict(config_from_yaml(text, str(path))))
-    return {k: v for k, v in flat.items() if k.startswith("model.") or k == "data.size"}
+                      f"data.size={list(trained)} only (drop data.size={asked})")
 
 
 def _protocol_words(metrics: dict) -> str:
@@ -210,8 +203,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         _print_metrics(results, folder.path.resolve().name)
         print(f"run folder: {args.out} (results.json, model.safetensors, metrics.jsonl)")
     elif args.command == "eval":
-        config, weights = _model_config(args.run, args.overrides, args.data)
-        results = evaluate_all(load_weights(build_model(config), weights), config)
+        config, weights, note = _model_config(args.run, args.overrides, args.data)
+        results = evaluate_all(_load_model(config, weights, note), config)
         label = Path(args.run).resolve().name if Path(args.run).is_dir() else Path(args.run).name
         print(json.dumps(results, indent=2)) if args.json else _print_metrics(results, label)
     elif args.command == "ablate":
@@ -255,12 +248,12 @@ def _export_pointcloud(args: argparse.Namespace) -> None:
     if Path(args.out).is_dir():
         raise ConfigError(f"Invalid --out {args.out}: a folder; name the .ply file to write in it (e.g. --out "
                           f"{Path(args.out) / 'cloud.ply'})")
-    config, weights = _model_config(args.run, args.overrides, args.data)
+    config, weights, note = _model_config(args.run, args.overrides, args.data)
     dataset = create_test_dataset(config, args.data)
     if not 0 <= args.index < len(dataset):
         raise ConfigError(f"Invalid --index {args.index}: {args.data} has {len(dataset)} test images")
     item = dataset[args.index]
-    depth = predict(load_weights(build_model(config), weights), item["image"][None], tuple(config.data.size))[0]
+    depth = predict(_load_model(config, weights, note), item["image"][None], tuple(config.data.size))[0]
     if not bool(torch.isfinite(depth).all()):  # as eval refuses it: a diverged run's NaN is no point cloud
         bad = int((~torch.isfinite(depth)).sum())
         raise NonFinitePredictionError(f"{args.run} predicts non-finite depth ({bad} of {depth.numel()} pixels of "

@@ -89,7 +89,8 @@ def test_rerun_of_finished_folder_says_where_results_are(run_dir, capsys):
 def test_eval_run_folder_and_weights_file(run_dir, capsys):
     assert main(["eval", str(run_dir), "--data", "synthetic/va", "--json"]) == 0
     from_folder = json.loads(capsys.readouterr().out)
-    assert from_folder == json.loads((run_dir / "results.json").read_text())
+    recorded = json.loads((run_dir / "results.json").read_text())  # eval scores: the training's share is the run's
+    assert from_folder == {t: {k: v for k, v in m.items() if k != "skipped_updates"} for t, m in recorded.items()}
     weights = run_dir / "model.safetensors"
     nyu_options = "data.options={synthetic/nyu: {environments: 2, views_per_environment: 3}}"
     assert main(["eval", str(weights), "--data", "synthetic/nyu", "--json", *TINY_ARGS, nyu_options]) == 0

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from depth_recipes.cli import main
 from depth_recipes.nerf import NerfSettings, run_nerf
@@ -75,3 +77,27 @@ def test_a_depth_model_that_supervises_no_ray_is_refused(tmp_path):
     with pytest.raises(ValueError, match="none of its model's 432 predicted depths .* supervises a ray"):
         run_nerf(out, SETTINGS, ["none", str(run)], progress=False, log=quiet)
     assert not (out / "variants").exists()  # refused before any variant trained
+
+
+def _tamper(weights: Path) -> None:
+    """Change one tensor of a run's model.safetensors, keeping the digest stored with the old ones."""
+    with safe_open(str(weights), "pt") as f:
+        metadata = f.metadata()
+    tensors = load_file(str(weights))
+    name = next(k for k, v in tensors.items() if v.is_floating_point())
+    tensors[name] = tensors[name] + 1
+    save_file(tensors, str(weights), metadata)
+
+
+@pytest.mark.parametrize("command", ["nerf", "eval", "export-pointcloud"])
+def test_weights_that_fail_their_digest_are_refused(tmp_path, capsys, command):
+    run = depth_run(tmp_path / "dsl")
+    _tamper(run / "model.safetensors")
+    argv = {"nerf": ["nerf", "--out", str(tmp_path / "nerf"), *ARGS, "--depth", str(run)],
+            "eval": ["eval", str(run), "--data", "synthetic/va"],
+            "export-pointcloud": ["export-pointcloud", str(run), "--data", "synthetic/va", "--out",
+                                  str(tmp_path / "x.ply")]}[command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{run / 'model.safetensors'} is damaged" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.ply").exists() and not (tmp_path / "nerf" / "variants").exists()
