@@ -274,14 +274,26 @@ def test_a_read_only_folder_without_config_yaml_names_config_yaml(finished, tmp_
         in err[0]
 
 
-def test_a_null_metric_in_results_json_is_named_not_a_traceback(finished, tmp_path, capsys):
+def test_a_damaged_results_json_beside_intact_weights_is_scored_again(finished, tmp_path, capsys):
+    """A null metric (a run never writes one) without a checkpoint: results.json is scored again
+    from the digest-checked weights, saying so, instead of a TypeError in the results table."""
     out = tmp_path / "run"
     shutil.copytree(finished.path, out)
     results = json.loads((out / "results.json").read_text())
     results["synthetic/va"]["abs_rel"] = None
     (out / "results.json").write_text(json.dumps(results))
+    weights = (out / "model.safetensors").read_bytes()
     args = [f"{k}={json.dumps(v)}" for k, v in {**SMALL, "keep_checkpoint": False}.items()]
-    assert main(["run", "supervised", "--out", str(out), *args]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].endswith(f"{out / 'results.json'}: synthetic/va.abs_rel is null, which a run never writes (its "
-                            "metrics are finite): it was edited or damaged"), err
+    assert main(["run", "supervised", "--out", str(out), *args]) == 0
+    err = capsys.readouterr().err
+    assert f"{out / 'results.json'}: synthetic/va.abs_rel is null, which a run never writes" in err
+    assert "scoring its model.safetensors again (its digest and config match); nothing is trained" in err
+    assert RunFolder(out).read_results() == finished.read_results()
+    assert (out / "model.safetensors").read_bytes() == weights
+
+
+def test_read_results_names_a_null_metric(tmp_path):
+    folder = RunFolder(tmp_path)
+    folder.results.write_text(json.dumps({"synthetic/va": {"abs_rel": None}}))
+    with pytest.raises(RunFolderError, match=r"synthetic/va.abs_rel is null, which a run never writes"):
+        folder.read_results()

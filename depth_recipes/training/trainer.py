@@ -208,11 +208,17 @@ class Trainer:
     def _finished_results(self) -> dict[str, dict[str, float]] | None:
         """A finished folder's results, verified; None where only the final files need rewriting
         (damaged beside a final checkpoint, which this run then re-evaluates)."""
+        weights_intact = False
         try:
-            self.run.verify_finished(self.config)
-            return self.run.read_results()
+            self.run.verify_weights(self.config)
+            weights_intact = True
+            results = self.run.read_results()
+            self.run.restore_config()  # a deleted config.yaml: the weights' (just checked to be this config's)
+            return results
         except DamagedFileError as error:
             checkpoint = self.run.load_checkpoint()
+            if checkpoint is None and weights_intact:  # results.json damaged, the weights intact: scored again
+                return self._rescore(f"{error}")
             if checkpoint is None or checkpoint["progress"]["stage"] < len(self.stages):
                 raise
             logger.warning("%s; writing the final files again from %s", error, self.run.checkpoint)
@@ -285,14 +291,15 @@ class Trainer:
             torch.distributed.barrier()
         return self.run.read_results()
 
-    def _rescore(self) -> dict[str, dict[str, float]]:
+    def _rescore(self, why: str | None = None) -> dict[str, dict[str, float]]:
         """A finished run's results.json scored again from its model.safetensors (digest and stored
-        config checked against this config), where no checkpoint was kept: nothing trains."""
+        config checked against this config), where no checkpoint was kept and results.json is
+        missing or (``why``) damaged: nothing trains."""
         self.run.verify_weights(self.config)
         self.run.restore_config()
         if self.rank == 0:
-            logger.warning("%s holds no %s: scoring its %s again (its digest and config match); nothing is trained",
-                           self.run.path, self.run.results.name, self.run.weights.name)
+            logger.warning("%s: scoring its %s again (its digest and config match); nothing is trained",
+                           why or f"{self.run.path} holds no {self.run.results.name}", self.run.weights.name)
             model = load_weights(build_model(self.config), self.run.weights).to(self.device)
             results = self.evaluate(model, self.config, progress=self.progress)
             self.run.write_results(_with_skipped(results, self._skipped_share()))
