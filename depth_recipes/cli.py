@@ -192,14 +192,15 @@ def _dispatch(args: argparse.Namespace) -> int:
     elif args.command == "run":
         recipe = create_recipe(args.recipe, config_file=args.config, overrides=args.overrides)
         folder = RunFolder(args.out)
-        if folder.finished and folder.holds(recipe.config):
-            print(f"{args.out} is finished: nothing to train; results in {folder.results}")
+        finished = folder.finished and folder.holds(recipe.config)
         try:
             results = run_recipe(recipe, args.out)
         except KeyboardInterrupt:
             print(f"depth-recipes run: interrupted; the same command resumes {args.out} from its last checkpoint",
                   file=sys.stderr)
             return 130
+        if finished:  # said once the folder's files were checked: a damaged one is an error, not "finished"
+            print(f"{args.out} is finished: nothing to train; results in {folder.results}")
         _print_metrics(results, folder.path.resolve().name)
         print(f"run folder: {args.out} (results.json, model.safetensors, metrics.jsonl)")
     elif args.command == "eval":

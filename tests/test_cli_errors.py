@@ -181,6 +181,21 @@ def _tree(folder: Path) -> list[Path]:
     return sorted(p.relative_to(folder) for p in folder.rglob("*") if p.name != ".run.lock")
 
 
+def test_a_finished_folder_with_a_damaged_file_is_not_called_finished(tmp_path, capsys):
+    from depth_recipes.training import RunFolder, build_model
+
+    recipe = create_recipe("supervised", overrides=T)
+    folder = RunFolder(tmp_path / "run")
+    folder.path.mkdir()
+    folder.write_config(recipe.config)
+    folder.write_weights(build_model(recipe.config), recipe.config)
+    folder.results.write_text("{}")
+    folder.weights.write_bytes(folder.weights.read_bytes()[:100])  # truncated
+    assert main(["run", "supervised", "--out", str(folder.path), *T]) == 2
+    out, err = capsys.readouterr()
+    assert "is finished" not in out and str(folder.weights) in err and len(err.strip().splitlines()) == 1
+
+
 def test_full_disk_names_the_reason_and_the_file(tmp_path, capsys, monkeypatch):
     def full(path, *args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
