@@ -141,6 +141,7 @@ def test_a_run_whose_every_update_was_skipped_fails_and_is_not_scored(tmp_path, 
     folder = RunFolder(out)
     assert not folder.results.exists() and not folder.weights.exists()
     args = [f"{k}={json.dumps(v)}" for k, v in {**SMALL, "on_nonfinite": "skip"}.items()]
+    capsys.readouterr()  # the first run's log lines (where an earlier main() set up logging)
     assert main(["run", "supervised", "--out", str(out), *args]) == 2  # the resume says it again, in one line
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "2 of 2 updates were skipped" in err[0]
