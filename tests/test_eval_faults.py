@@ -4,6 +4,7 @@ is (the run's config stored with the weights), and the line on stderr says what 
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -27,6 +28,47 @@ def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval_faults") / "run"
     run_recipe(create_recipe("supervised", overrides=SMALL), out, progress=False)
     return RunFolder(out)
+
+
+def evaluated(capsys, *args: str) -> tuple[dict, list[str]]:
+    """`depth-recipes eval ARGS --json`: the metrics and the stderr lines."""
+    assert main(["eval", *args, "--json"]) == 0
+    captured = capsys.readouterr()
+    return json.loads(captured.out), captured.err.strip().splitlines()
+
+
+def test_a_weights_file_is_scored_as_its_run_folder(finished, capsys):
+    """The stored config's data.train (the protocol) and data.options (the images) are used, not
+    the defaults: the file's score is the folder's."""
+    from_folder, _ = evaluated(capsys, str(finished.path), "--data", "synthetic/replica")
+    from_file, err = evaluated(capsys, str(finished.weights), "--data", "synthetic/replica")
+    assert from_file == from_folder
+    stored = finished.read_results()["synthetic/replica"]
+    assert {k: stored[k] for k in from_file["synthetic/replica"]} == from_file["synthetic/replica"]
+    assert from_file["synthetic/replica"]["protocol"] == "intra" and from_file["synthetic/replica"]["images"] == 3
+    assert len(err) == 1 and err[0].startswith(f"note: {finished.weights}: the config of its supervised run is reused")
+    assert "data.train=synthetic/replica: synthetic/replica is scored intra-dataset" in err[0]
+    assert "data.test_limit=3" in err[0]
+
+
+def test_a_checkpoint_file_is_scored_with_its_stored_config(finished, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(finished.path, out)
+    from_file, err = evaluated(capsys, str(out / "checkpoint.pt"), "--data", "synthetic/replica")
+    assert from_file["synthetic/replica"]["protocol"] == "intra" and "the config of its supervised run" in err[0]
+
+
+def test_a_plain_state_dict_says_the_defaults_are_assumed(finished, tmp_path, capsys):
+    from depth_recipes.training import build_model, load_weights
+
+    model = load_weights(build_model(finished.saved_config()), finished.weights)
+    plain = tmp_path / "plain.pt"
+    torch.save(model.state_dict(), plain)
+    args = [f"{k}={json.dumps(v)}" for k, v in {"model.encoder": "test_resnet", "data.size": [32, 32]}.items()]
+    results, err = evaluated(capsys, str(plain), "--data", "synthetic/replica", *args)
+    assert results["synthetic/replica"]["protocol"] == "cross"  # the default data.train is another dataset
+    assert len(err) == 1 and f"{plain} stores no run config: the defaults are assumed" in err[0]
+    assert "is scored zero-shot" in err[0]
 
 
 def test_the_stored_config_and_the_note_without_the_cli(finished, tmp_path):
