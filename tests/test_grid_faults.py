@@ -266,6 +266,14 @@ def test_a_training_set_whose_data_cannot_be_read_fails_its_cells_only(cells, tm
     assert "2 of 4 cells finished" in text and "Invalid environments: 0" in text
 
 
+def test_a_data_options_typo_for_one_training_set_refuses_the_grid_before_anything_runs(tmp_path):
+    options = {**tiny_grid()["overrides"]["data.options"], "synthetic/hm3d": {"environmentz": 3}}
+    source = tiny_grid(train=["synthetic/replica", "synthetic/hm3d"], seeds=[0],
+                       overrides={**tiny_grid()["overrides"], "data.options": options})
+    with pytest.raises(GridError, match="synthetic/hm3d's loader takes no 'environmentz' .did you mean 'environments'"):
+        parse_grid(source)
+
+
 # ---- exit codes ----------------------------------------------------------------------------------
 def test_failed_cells_and_an_unreadable_grid_exit_differently(cells, tmp_path, monkeypatch, capsys):
     from depth_recipes.ablate import runner
