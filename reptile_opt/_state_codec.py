@@ -25,6 +25,7 @@ counters and RNG are never touched. The header lists the placeholders, and loadi
 from __future__ import annotations
 
 import copy
+from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,7 +35,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 __all__ = ["STATE_VERSION", "Placeholders", "WrapperState", "check_header", "check_saved_count",
-           "check_saved_optimizer", "placeholders", "without_placeholders"]
+           "check_saved_optimizer", "join_header", "placeholders", "split_header", "without_placeholders"]
 
 # The version of every wrapper's state_dict layout; load_state_dict reads this one only.
 STATE_VERSION = 2
@@ -60,6 +61,72 @@ class Placeholders:
 
     def header(self) -> dict[str, Any]:
         return {"params": sorted(self.state), "group_keys": [sorted(keys) for keys in self.group_keys]}
+
+
+# Header entries that are lists over the param groups, lists of parameter indices, and
+# placeholder listings ({"params": indices, "group_keys": per group}): each group's header holds
+# its own part, so a group's entry does not depend on the other groups (a repeated or reordered
+# group has the same representation, as timm's and torch's state-dict tests ask).
+_PER_GROUP = ("param_shapes", "counter_keys")
+_INDICES = ("no_grad",)
+_LISTINGS = ("placeholders", "meta_placeholders")
+
+
+def split_header(header: dict[str, Any], sizes: Sequence[int]) -> list[dict[str, Any]]:
+    """One header per param group (of ``sizes`` parameters each), its lists cut to the group."""
+    starts = [sum(sizes[:g]) for g in range(len(sizes))]
+
+    def local(indices: list[int], g: int) -> list[int]:
+        return [i - starts[g] for i in indices if starts[g] <= i < starts[g] + sizes[g]]
+
+    parts = []
+    for g in range(len(sizes)):
+        part = dict(header)
+        for key in _PER_GROUP:
+            if key in header:
+                part[key] = header[key][g]
+        for key in _INDICES:
+            if key in header:
+                part[key] = local(header[key], g)
+        for key in _LISTINGS:
+            if key in header:
+                listing = header[key]
+                part[key] = {"params": local(listing["params"], g),
+                             "group_keys": listing["group_keys"][g] if listing["group_keys"] else []}
+        parts.append(part)
+    return parts
+
+
+def join_header(parts: Sequence[dict[str, Any]], sizes: Sequence[int], owner: str) -> dict[str, Any]:
+    """The one header ``split_header`` cut into ``parts``; a ValueError where the groups'
+    shared entries differ."""
+    own = (*_PER_GROUP, *_INDICES, *_LISTINGS)
+    shared = {k: v for k, v in parts[0].items() if k not in own}
+    for index, part in enumerate(parts):
+        if {k: v for k, v in part.items() if k not in own} != shared:
+            raise ValueError(f"Invalid {owner} state_dict: param group {index}'s header differs from the first group's")
+    starts = [sum(sizes[:g]) for g in range(len(sizes))]
+    header = dict(shared)
+
+    def indices(value: object, g: int) -> list[int]:
+        if not isinstance(value, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in value):
+            raise ValueError(f"Invalid {owner} state_dict: param group {g}'s {value!r} is not a list of indices")
+        return [starts[g] + i for i in value]
+
+    for key in _PER_GROUP:
+        if key in parts[0]:
+            header[key] = [part.get(key) for part in parts]
+    for key in _INDICES:
+        if key in parts[0]:
+            header[key] = [i for g, part in enumerate(parts) for i in indices(part.get(key), g)]
+    for key in _LISTINGS:
+        if key in parts[0]:
+            listings: list[Any] = [part.get(key) for part in parts]
+            if not all(isinstance(x, dict) and "params" in x and "group_keys" in x for x in listings):
+                raise ValueError(f"Invalid {owner} state_dict: {key} {listings!r} are not placeholder listings")
+            header[key] = {"params": [i for g, x in enumerate(listings) for i in indices(x["params"], g)],
+                           "group_keys": [x["group_keys"] for x in listings]}
+    return header
 
 
 def check_saved_count(state_dict: dict[str, Any], key: str, owner: str, minimum: int = 0) -> int:
@@ -127,9 +194,20 @@ def placeholders(optimizer: Optimizer, needed: Sequence[int] | None = None) -> P
         needed = [i for i, p in enumerate(params) if not optimizer.state.get(p)]
     if not needed:
         return Placeholders()
-    memo: dict[int, Any] = {id(p): p.detach().clone().requires_grad_(p.requires_grad) for p in params}
+    memo: dict[int, Any] = {}
+    for p in params:  # the parameters' attributes too (Adahessian keeps p.hess)
+        clone = p.detach().clone().requires_grad_(p.requires_grad)
+        clone.__dict__.update(copy.deepcopy(p.__dict__))
+        memo[id(p)] = clone
+    # the copy's state without the empty entries the wrapper keeps (Adagrad's __setstate__
+    # reads a "step" from every entry)
+    memo[id(optimizer.state)] = defaultdict(dict, {memo[id(p)]: copy.deepcopy(entry, memo)
+                                                   for p, entry in optimizer.state.items() if entry and id(p) in memo})
     with torch.random.fork_rng(devices=_cuda_devices(params)):
-        scratch = copy.deepcopy(optimizer, memo)
+        try:
+            scratch = copy.deepcopy(optimizer, memo)
+        except (TypeError, RuntimeError, AttributeError, KeyError):  # a copy it does not allow
+            return Placeholders()
         clones = _params(scratch)
         for index, clone in enumerate(clones):
             clone.grad = torch.zeros_like(clone) if clone.requires_grad else None
@@ -142,8 +220,8 @@ def placeholders(optimizer: Optimizer, needed: Sequence[int] | None = None) -> P
         try:
             step = type(scratch).step
             getattr(step, "__wrapped__", step)(scratch)  # torch's step wrapper runs the hooks: not for this
-        except (TypeError, RuntimeError):  # a step that needs a closure: no structure to give
-            return Placeholders()
+        except (TypeError, RuntimeError, AttributeError, KeyError):  # a step that needs a closure (or
+            return Placeholders()  # its own setup) on a scratch copy: no structure to give
     state = {i: dict(scratch.state[clones[i]]) for i in needed if scratch.state.get(clones[i])}
     group_keys = [{k: v for k, v in group.items() if k not in keys}
                   for group, keys in zip(scratch.param_groups, before, strict=True)]

@@ -9,6 +9,7 @@ of inner steps and meta steps, and ``reset_inner_state``.
 
 from __future__ import annotations
 
+import copy
 import enum
 import math
 import sys
@@ -31,7 +32,9 @@ from ._state_codec import (
     check_saved_count,
     check_saved_optimizer,
     entries,
+    join_header,
     placeholders,
+    split_header,
     with_placeholders,
     without_placeholders,
 )
@@ -145,6 +148,9 @@ class WrappedOptimizer(Optimizer):
         self._adopted_groups = len(inner.param_groups)
         self._counter_keys: list[list[str]] = [[] for _ in inner.param_groups]  # group keys the inner step adds
         self._stateless = False  # the inner step makes no state (no placeholders to look for)
+        # The state the inner optimizer's constructor made (Adagrad's sums, Adahessian's hessian
+        # step), which its step expects: what a fresh inner optimizer starts from.
+        self._fresh_state = {p: _copied(entry) for p, entry in inner.state.items() if entry}
         super().__init__(inner.param_groups, inner.defaults)
         self.param_groups = inner.param_groups
         self.state = inner.state
@@ -215,6 +221,8 @@ class WrappedOptimizer(Optimizer):
         """A fresh inner optimizer: its per-parameter state and the counters its step keeps in
         the param groups dropped (the hyperparameters, lr included, stay)."""
         self.inner.state.clear()
+        for param, entry in self._fresh_state.items():
+            self.inner.state[param] = _copied(entry, param.device)
         for group, keys in zip(self.inner.param_groups, self._counter_keys, strict=True):
             for key in keys:
                 group.pop(key, None)
@@ -225,10 +233,32 @@ class WrappedOptimizer(Optimizer):
         """Inner state holding NaN/inf is dropped: those parameters start the inner optimizer afresh."""
         params = self._params()
         for index in poisoned_state(self.inner, params):
-            self.inner.state[params[index]] = {}
+            param = params[index]
+            self.inner.state[param] = _copied(self._fresh_state.get(param, {}), param.device)
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         self.inner.zero_grad(set_to_none=set_to_none)
+
+    # --- torch.amp.GradScaler ----------------------------------------------------------------
+
+    def _scaler_skipped(self) -> bool:
+        """Under ``scaler.step(opt)`` (a subclass with ``_step_supports_amp_scaling``, which the
+        scaler calls at every step with ``grad_scale`` and ``found_inf`` set instead of calling
+        only the steps it keeps): whether the scaler found an inf/NaN, so that the step is not
+        taken (``last_outcome`` ``SKIPPED``, not counted in ``skipped_steps``); else the
+        gradients are unscaled here, as the scaler would have (one host sync, as its own)."""
+        found_inf = self.__dict__.get("found_inf")
+        if found_inf is None:
+            return False
+        if bool(found_inf):
+            self.last_outcome = StepOutcome.SKIPPED
+            return True
+        scale = self.__dict__.get("grad_scale")  # None: the loop called scaler.unscale_(opt) itself
+        if scale is not None:
+            grads = list({id(p): p.grad for p in self._params() if p.grad is not None}.values())  # each once
+            if grads:
+                torch._foreach_mul_(local_tensors(grads), scale.double().reciprocal().float())
+        return False
 
     # --- the non-finite policy -------------------------------------------------------------
 
@@ -364,8 +394,9 @@ class WrappedOptimizer(Optimizer):
             "placeholders": found.header(),
             **own.header,
         }
-        for group in groups:  # every group: a repeated or reordered group keeps its header
-            group[self.KEY] = dict(header)
+        sizes = [len(g["params"]) for g in groups]
+        for group, part in zip(groups, split_header(header, sizes), strict=True):
+            group[self.KEY] = part  # every group: its own part, so a repeated group keeps its header
         extras = {k: v for k, v in inner.items() if k not in ("state", "param_groups")}
         state_dict: dict[str, Any] = {**extras, "state": state, "param_groups": groups}
         for post_hook in self._optimizer_state_dict_post_hooks.values():
@@ -422,15 +453,16 @@ class WrappedOptimizer(Optimizer):
             raise ValueError(f"Invalid {owner} state_dict: not an optimizer state_dict (no 'state' and "
                              "'param_groups')")
         check_old_layout(groups, owner)
-        header = groups[0].get(key_name)
-        if header is None:  # another wrapper's (its header names its kind), or a plain optimizer's
-            header = next((v for v in groups[0].values() if isinstance(v, dict) and "kind" in v), None)
-        check_header(header, owner, ("inner_type", "param_shapes", "skipped_steps", "consecutive_skips",
-                                     "losses_finite", "buffers", "counter_keys", "placeholders", *self.STATE_KEYS))
+        first_header = groups[0].get(key_name)
+        if first_header is None:  # another wrapper's (its header names its kind), or a plain optimizer's
+            first_header = next((v for v in groups[0].values() if isinstance(v, dict) and "kind" in v), None)
+        required = ("inner_type", "param_shapes", "skipped_steps", "consecutive_skips", "losses_finite", "buffers",
+                    "counter_keys", "placeholders", *self.STATE_KEYS)
+        check_header(first_header, owner, required)
         for index, group in enumerate(groups):
-            if group.get(key_name) != header:
-                raise ValueError(f"Invalid {owner} state_dict: param group {index}'s {key_name!r} entry differs "
-                                 "from the first group's")
+            if not isinstance(group.get(key_name), dict):
+                raise ValueError(f"Invalid {owner} state_dict: param group {index} has no {key_name!r} entry")
+        header = join_header([g[key_name] for g in groups], [len(g["params"]) for g in groups], owner)
         for key, entry in state.items():
             if not isinstance(entry, dict):
                 raise ValueError(f"Invalid {owner} state_dict: state[{key!r}] is not a dict")
@@ -608,6 +640,12 @@ class MetaWrapper(WrappedOptimizer):
         self.inner_step_count = int(header["inner_step_count"])
         self.meta_step_count = int(header["meta_step_count"])
         self._steps_in_iteration = int(header["steps_in_iteration"])
+
+
+def _copied(entry: dict[str, Any], device: torch.device | None = None) -> dict[str, Any]:
+    """A copy of one parameter's optimizer state (its tensors cloned, on ``device`` if given)."""
+    return {k: (v.detach().to(device, copy=True) if device is not None else v.detach().clone())
+            if isinstance(v, Tensor) else copy.deepcopy(v) for k, v in entry.items()}
 
 
 def _shapes(groups: Sequence[Any]) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
-from typing import overload
+from typing import Any, overload
 
 import torch
 from torch import Tensor, nn
@@ -264,6 +264,21 @@ class GradientAccumulation(WrappedOptimizer):
                     "window_count": self.window_count, "no_grad": no_grad},
             per_param=grads,
         )
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Mid-window the sum so far is in the parameters' .grad, which copying or pickling a
+        # Parameter does not carry: carried here, so a copy finishes the same window.
+        state = super().__getstate__()
+        if self.micro_step_count:
+            state["_pending_grads"] = [None if p.grad is None else p.grad.detach().clone() for p in self._params()]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        pending = state.pop("_pending_grads", None)
+        super().__setstate__(state)
+        if pending is not None:
+            for p, grad in zip(self._params(), pending, strict=True):
+                p.grad = grad
 
     def _check_state(self, own: WrapperState) -> None:
         owner, header = "GradientAccumulation", own.header

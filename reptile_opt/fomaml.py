@@ -73,6 +73,10 @@ class FirstOrderMAML(MetaWrapper):
     """
 
     KEY = "fomaml"
+    # torch.amp.GradScaler calls every step() with grad_scale and found_inf set (_scaler_skipped),
+    # so a step it skips is seen: last_outcome says SKIPPED, and in_query_step says which batch
+    # (support or query) the loop gives next.
+    _step_supports_amp_scaling = True
     NESTING_HINT = "wrap the plain inner optimizer once"
 
     def __init__(
@@ -123,6 +127,8 @@ class FirstOrderMAML(MetaWrapper):
 
     def step(self, closure: Callable[[], float] | None = None) -> float | None:
         """An inner step on the current (support) gradient, or, after L of them, the meta step."""
+        if self._scaler_skipped():  # not a step: the loop gives this place in the task a batch again
+            return None
         if self.in_query_step:
             loss = None
             if closure is not None:

@@ -54,7 +54,9 @@ class LerpSGD(Optimizer):
         lr = check_rate("lr", lr)
         if foreach is not None:
             check_bool("foreach", foreach)
-        super().__init__(params, {"lr": lr, "foreach": foreach})
+        # torch.optim adds "differentiable" to the defaults after the first groups are in: given
+        # here, a group added later has the same keys as the first ones
+        super().__init__(params, {"lr": lr, "foreach": foreach, "differentiable": False})
         self._targets: Targets | None = None
 
     def step_toward(self, targets: Targets) -> None:

@@ -135,6 +135,9 @@ class ReptileOptimizer(MetaWrapper):
     """
 
     KEY = "reptile"
+    # torch.amp.GradScaler calls every step() with grad_scale and found_inf set (_scaler_skipped),
+    # so a step it skips is seen: last_outcome says SKIPPED (it is not an inner step).
+    _step_supports_amp_scaling = True
     STATE_KEYS = (*MetaWrapper.STATE_KEYS, "master_weights", "iteration_begun")
     NESTING_HINT = "wrap the plain inner optimizer once (one meta step per inner_steps inner steps)"
 
@@ -284,6 +287,8 @@ class ReptileOptimizer(MetaWrapper):
         With a closure, the losses it returns are checked (without a host sync) at the meta step.
         """
         self._adopt_new_groups()
+        if self._scaler_skipped():  # not an inner step: the batch is lost, as in plain AMP training
+            return None
         if not self._begun:
             self._begin_iteration()
         loss = self._inner_step(closure)

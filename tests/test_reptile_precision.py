@@ -5,7 +5,7 @@ import functools
 import pytest
 import torch
 
-from reptile_opt import ReptileOptimizer
+from reptile_opt import FirstOrderMAML, ReptileOptimizer, StepOutcome
 
 mse = torch.nn.functional.mse_loss
 
@@ -137,11 +137,39 @@ def scaled_run(scaler_device, model, opt, steps, overflow_at=(), autocast_dtype=
         if s in overflow_at:  # what an fp16 overflow in the backward looks like
             next(model.parameters()).grad.fill_(float("inf"))
         before = opt.inner_step_count
-        scaler.step(opt)  # GradScaler does not call opt.step() when it finds an inf
+        scaler.step(opt)  # a step the scaler found an inf in is not taken
         scaler.update()
         if opt.inner_step_count > before:
             taken.append(s)
+        else:
+            assert opt.last_outcome is StepOutcome.SKIPPED
     return taken, scaler
+
+
+def test_a_step_gradscaler_skips_is_seen_and_keeps_firstordermaml_on_its_batch():
+    """FirstOrderMAML: L support steps, then the query. A step the scaler skips is not taken and
+    not counted, and says so (last_outcome SKIPPED): the loop gives that place in the task (a
+    support or the query batch, in_query_step says which) a batch again."""
+    model = small_model()
+    opt = FirstOrderMAML(torch.optim.SGD(model.parameters(), lr=0.05), 2,
+                         meta_optimizer=functools.partial(torch.optim.SGD, lr=0.1))
+    scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 10)
+    places, s = [], 0
+    while opt.meta_step_count < 3:
+        place = "query" if opt.in_query_step else "support"
+        x, y = batch(s)
+        opt.zero_grad()
+        scaler.scale(mse(model(x), y)).backward()
+        if s in (1, 6):  # a support step of task 1 and the query of task 2 overflow
+            next(model.parameters()).grad.fill_(float("inf"))
+        scaler.step(opt)
+        scaler.update()
+        places.append((place, opt.last_outcome))
+        s += 1
+    assert places[1] == ("support", StepOutcome.SKIPPED) and places[6] == ("query", StepOutcome.SKIPPED)
+    assert places[2][0] == "support" and places[7][0] == "query"  # the same place again
+    assert (s, opt.skipped_steps) == (11, 0)
+    assert all(torch.isfinite(p).all() for p in model.parameters())
 
 
 def plain_run(model, opt, batches):
@@ -159,6 +187,7 @@ def test_a_step_gradscaler_skips_is_not_an_inner_step_on_cpu():
     assert taken == [0, 2, 3, 4, 6, 7]
     assert (opt.inner_step_count, opt.meta_step_count) == (6, 2)  # meta steps after 3 *taken* steps
     assert scaler.get_scale() == 2.0 ** 8  # halved at each overflow
+    assert opt.skipped_steps == 0  # the scaler's skips are not the non-finite policy's
     # Scaling by powers of two is exact: the same as a plain run over the batches taken.
     ref_opt = ReptileOptimizer(torch.optim.SGD(reference.parameters(), lr=0.05), 3, 0.5)
     plain_run(reference, ref_opt, taken)
