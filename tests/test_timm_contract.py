@@ -61,6 +61,12 @@ ROSENBROCK = ["sgd", "adamw", "muon", "adopt", "adafactorbv", "kron", "lamb", "l
               "rmsproptf", "sgdp"]
 
 
+@pytest.fixture(autouse=True)
+def eager_kron(monkeypatch):
+    """Kron torch.compiles its helpers per parameter shape (seconds each on a CPU); eager here."""
+    monkeypatch.setattr("timm.optim.kron.has_dynamo", False)
+
+
 def inner_name(name):
     return name[len(reptile_timm.PREFIX):]
 
@@ -224,13 +230,13 @@ def test_state_dict_resumes_bit_for_bit_and_is_deterministic(name):
     assert_same(restored.state_dict()["state"], optimizer.state_dict()["state"])
 
 
-REPEATED_GROUP_DEFECT = (
-    "issue 38: the header in every param group holds lists over all groups (param_shapes, counter_keys), and a "
-    "meta group added later has LerpSGD's 'differentiable' default, which the constructor's groups lack")
+GROUP_COUNTER = pytest.mark.xfail(strict=True, reason=(
+    "issue 38: LAMB and Adan keep a 'step' counter in each param group; the repeated group, adopted as a new "
+    "one, has no counter_keys in its header, the original's has ['step']"))
 
 
-@pytest.mark.xfail(strict=True, reason=REPEATED_GROUP_DEFECT)
-@pytest.mark.parametrize("name", FIRST_ORDER)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=GROUP_COUNTER) if fnmatch.fnmatch(n, "*lamb*") or
+                                  fnmatch.fnmatch(n, "*adan*") else n for n in FIRST_ORDER])
 def test_a_repeated_param_group_has_the_same_representation(name):
     """timm's ``optimizer_c.param_groups.extend(optimizer_c.param_groups)`` on an optimizer loaded
     from a primed one's state_dict: the repeated last group is saved as the original's last group.
