@@ -244,11 +244,8 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 
 def _export_pointcloud(args: argparse.Namespace) -> None:
-    if not args.out.strip():
+    if not args.out.strip():  # Path("") is the current directory (a folder is refused when written: "Is a directory")
         raise ConfigError(f"Invalid --out {args.out!r}: name the .ply file to write (e.g. --out cloud.ply)")
-    if Path(args.out).is_dir():
-        raise ConfigError(f"Invalid --out {args.out}: a folder; name the .ply file to write in it (e.g. --out "
-                          f"{Path(args.out) / 'cloud.ply'})")
     config, weights, note = _model_config(args.run, args.overrides, args.data)
     dataset = create_test_dataset(config, args.data)
     if not 0 <= args.index < len(dataset):

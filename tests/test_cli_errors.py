@@ -118,8 +118,6 @@ CASES = [
     ("demo --out ''", ["demo", "--out", ""], None, "Invalid --out '': name the demo's folder"),
     ("export-pointcloud --out ''", ["export-pointcloud", "{tmp}/run", "--data", "synthetic/va", "--out", ""],
      _run_folder(), "Invalid --out '': name the .ply file to write"),
-    ("export-pointcloud --out a folder", ["export-pointcloud", "{tmp}/run", "--data", "synthetic/va", "--out",
-                                          "{tmp}/run"], _run_folder(), "Invalid --out {tmp}/run: a folder"),
     ("DPT run at another size", ["eval", "{tmp}/dpt", "--data", "synthetic/va", "data.size=[48,48]"], _dpt_run(),
      "trained at data.size=[32, 32]: its position embedding is built for that size, so it is evaluated at "
      "data.size=[32, 32] only (drop data.size=[48, 48])"),
