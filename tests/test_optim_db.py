@@ -8,10 +8,11 @@ which takes only sparse gradients) through ``ReptileOptimizer``, ``FirstOrderMAM
 ``GradientAccumulation`` and check what ``TestOptimRenewed`` checks that applies to a wrapper:
 
 * resuming from a state_dict saved mid-update (mid meta-iteration, mid window), through
-  ``torch.save`` and ``torch.load(weights_only=True)``, is bit-identical to not stopping;
-* ``copy.deepcopy`` keeps the public attributes and gives an independent optimizer, and an
-  optimizer with an LR scheduler attached pickles and deep-copies into one that trains its own
-  parameters only;
+  ``torch.save`` and ``torch.load(weights_only=True)``, is bit-identical to not stopping
+  (wherever torch's optimizer itself resumes bit for bit; NAdam in fp64 does not);
+* ``copy.deepcopy`` keeps the public attributes, and an optimizer with an LR scheduler attached
+  deep-copies and pickles mid-update into one that trains its own parameters only, as the
+  original goes on to;
 * a step without gradients changes nothing; step pre- and post-hooks fire once per ``step()``;
 * a tensor lr trains as the same float lr, and ``foreach=True`` as ``foreach=False``;
 
@@ -19,7 +20,7 @@ and Reptile's algebra: with β = 1 and no reset it is its inner optimizer, bit f
 β = 0 the meta weights never move. Last, ``state_dict()`` only reads, over every optimizer in
 timm's registry that builds on a CPU (not ``fused*``, ``bnb*``), for every wrapper, with and
 without ``reset_inner_state``: a run that calls it after every step ends bit-identical to one
-that never does.
+that never does (Kron eagerly: it torch.compiles its helpers per shape, seconds each).
 
 The model is two 2-d weights (Muon takes matrices only), 12 numbers in all; every run is a few
 steps, so each test covers all of an optimizer's configurations in one call.
