@@ -19,29 +19,32 @@ from safetensors.torch import load_file, save_file
 
 from depth_recipes.cli import main
 from depth_recipes.training import RunFolder
-from depth_recipes.training.run_folder import DamagedFileError, RunFolderError
+from depth_recipes.training.run_folder import DamagedFileError, RunFolderError, state_digest
 
 NERF = ["--scene", "replica:15", "--train-views", "2", "--test-views", "1", "--size", "10", "12", "--steps", "2",
         "--device", "cpu"]
 
 
 def poison(folder: Path, *, finished: bool) -> Path:
-    """NaN in every float tensor of the run's weights (finished) or its checkpoint's model (unfinished)."""
+    """NaN in every float tensor of the run's weights (finished) or its checkpoint's model
+    (unfinished), with the digests a diverged run writes for them (so the files are intact)."""
     run = RunFolder(folder)
     if finished:
         with safe_open(str(run.weights), "pt") as f:
-            metadata = f.metadata()
-        tensors = load_file(str(run.weights))
-        save_file({k: v.fill_(float("nan")) if v.is_floating_point() else v for k, v in tensors.items()},
-                  str(run.weights), metadata)
+            stored = json.loads(f.metadata()["run"])
+        tensors = {k: v.fill_(float("nan")) if v.is_floating_point() else v
+                   for k, v in load_file(str(run.weights)).items()}
+        stored["digest"] = state_digest(tensors)
+        save_file(tensors, str(run.weights), {"run": json.dumps(stored, sort_keys=True)})
     else:
         run.weights.unlink()
         run.results.unlink()
         state = torch.load(run.checkpoint, weights_only=True)
+        state.pop("digest", None)
         for value in state["model"].values():
             if value.is_floating_point():
                 value.fill_(float("nan"))
-        torch.save(state, run.checkpoint)
+        run.save_checkpoint(state)
     return folder
 
 
