@@ -70,6 +70,8 @@ def test_the_installed_wheel_imports_and_runs_the_readme_example(dist, tmp_path)
     assert where.count(str(site)) == 2, where
     assert "supervised" in run(str(env / "bin" / "depth-recipes"), "list")
     readme = (ROOT / "README.md").read_text()
-    example = re.search(r"```python\n(.*?)```", readme, flags=re.S).group(1)
+    # the first complete example (the first screen's snippet is three lines of the reader's loop)
+    example = next(block for block in re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+                   if "loss before" in block)
     out = run(str(python), "-c", example)
     assert "loss before" in out and "loss after" in out
