@@ -177,8 +177,11 @@ class WrappedOptimizer(Optimizer):
             raise RuntimeError(f"{type(self).__name__}: the inner optimizer has {len(groups)} param groups, "
                                f"but {self._adopted_groups} were adopted; param groups cannot be removed")
         while self._adopted_groups < len(groups):
-            self._adopt_group(self._adopted_groups, groups[self._adopted_groups])
-            self._counter_keys.append([])
+            group = groups[self._adopted_groups]
+            self._adopt_group(self._adopted_groups, group)
+            # a group listed again (timm's and torch's repeated-group tests) keeps its counter keys
+            known = zip(groups[:len(self._counter_keys)], self._counter_keys, strict=True)
+            self._counter_keys.append(next((list(keys) for g, keys in known if g is group), []))
             self._adopted_groups += 1
         self._stateless = False
         self._fill_state()

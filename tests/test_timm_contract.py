@@ -230,13 +230,7 @@ def test_state_dict_resumes_bit_for_bit_and_is_deterministic(name):
     assert_same(restored.state_dict()["state"], optimizer.state_dict()["state"])
 
 
-GROUP_COUNTER = pytest.mark.xfail(strict=True, reason=(
-    "issue 38: LAMB and Adan keep a 'step' counter in each param group; the repeated group, adopted as a new "
-    "one, has no counter_keys in its header, the original's has ['step']"))
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=GROUP_COUNTER) if fnmatch.fnmatch(n, "*lamb*") or
-                                  fnmatch.fnmatch(n, "*adan*") else n for n in FIRST_ORDER])
+@pytest.mark.parametrize("name", FIRST_ORDER)
 def test_a_repeated_param_group_has_the_same_representation(name):
     """timm's ``optimizer_c.param_groups.extend(optimizer_c.param_groups)`` on an optimizer loaded
     from a primed one's state_dict: the repeated last group is saved as the original's last group.
