@@ -13,7 +13,7 @@ from torch.utils._foreach_utils import _has_foreach_support
 
 from .functional import on_device
 
-__all__ = ["Layout", "common_device_and_dtype", "copy_", "drop_non_finite_state", "layout", "local_tensors",
+__all__ = ["Layout", "common_device_and_dtype", "copy_", "layout", "local_tensors",
            "meta_copy", "meta_dtype", "poisoned_state", "regroup", "sharded"]
 
 _HALF_DTYPES = (torch.float16, torch.bfloat16)
@@ -97,12 +97,6 @@ def _holds_non_finite(value: Any) -> bool:
     if isinstance(value, dict):
         return any(_holds_non_finite(v) for v in value.values())
     return False
-
-
-def drop_non_finite_state(optimizer: Optimizer) -> None:
-    """Forget the per-parameter state that holds NaN/inf (those parameters start afresh)."""
-    for param in [p for p, s in optimizer.state.items() if _holds_non_finite(s)]:
-        del optimizer.state[param]
 
 
 def poisoned_state(optimizer: Optimizer, params: list[Tensor]) -> list[int]:

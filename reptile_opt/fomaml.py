@@ -181,7 +181,7 @@ class FirstOrderMAML(MetaWrapper):
         )
 
     def _check_state(self, own: WrapperState) -> None:
-        owner = "FirstOrderMAML"
+        owner = type(self).__name__
         self._check_counters(own, last=self.inner_steps)
         steps = own.header["steps_in_iteration"]
         start = [entry["start"] for entry in own.per_param if "start" in entry]

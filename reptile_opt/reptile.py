@@ -261,7 +261,7 @@ class ReptileOptimizer(MetaWrapper):
 
         def refuse(*_: Any) -> None:
             raise RuntimeError(
-                "ReptileOptimizer: step() inside swap_meta_weights(); the model holds the meta "
+                f"{type(self).__name__}: step() inside swap_meta_weights(); the model holds the meta "
                 "weights there, and leaving the block puts the explored weights back"
             )
 
@@ -493,7 +493,7 @@ class ReptileOptimizer(MetaWrapper):
         for i, (group, weights) in enumerate(zip(groups, self._meta_groups, strict=True)):
             if len(group["params"]) != len(weights):
                 raise RuntimeError(
-                    f"ReptileOptimizer: param group {i} now has {len(group['params'])} parameters "
+                    f"{type(self).__name__}: param group {i} now has {len(group['params'])} parameters "
                     f"but {len(weights)} meta weights; add parameters with add_param_group instead"
                 )
 
@@ -566,7 +566,7 @@ class ReptileOptimizer(MetaWrapper):
         )
 
     def _check_state(self, own: WrapperState) -> None:
-        owner, header = "ReptileOptimizer", own.header
+        owner, header = type(self).__name__, own.header
         self._follow_params()
         self._check_equal(header, "master_weights", self.master_weights)
         self._check_flag(header, "iteration_begun")
