@@ -292,9 +292,9 @@ def test_an_edited_grid_keeps_the_previous_outputs(tmp_path):
 
     quiet = {"log": lambda _: None, "report_html": False, "command": failing}
     run_grid(grid(1e-3), tmp_path, **quiet)
-    tables = (tmp_path / "tables.md").read_text()
     run_grid(grid(1e-3), tmp_path, **quiet)  # the same grid: nothing moved
     assert not (tmp_path / "previous").exists()
+    tables = (tmp_path / "tables.md").read_text()  # the outputs as the edit finds them (their time included)
     run_grid(grid(1e-4), tmp_path, **quiet)
     kept = tmp_path / "previous" / "1"
     assert (kept / "tables.md").read_text() == tables
