@@ -31,6 +31,13 @@
 # first seeds; it resumes with the same command, and whatever has finished is what the tables
 # report (n per row).
 #
+# What ran: seeds 5-9 were started from a worktree at commit 973a23c (one worker, one thread, 2 cores
+# shared with other work). Seed 5 finished all three methods (DSL 1,411 s, compute-matched DSL
+# 2,786 s, +Meta 1,471 s of wall time) and is archived; seeds 6-9 were cut by the CPU budget
+# (their cells stay listed and resume with the command below). So ResNet-18's rows pair 6 seeds,
+# ResNet-34's 5. At n = 6 the paired-t intervals exclude the paper's Δ on VA and Replica; NYU's
+# still covers both 0 and -4.3 % (n_plug: 10 from seeds 0-4, 8 from seeds 0-5).
+#
 #   depth-recipes ablate examples/grids/bench_tables23.yaml --out docs/grids/bench_tables23 --workers 2
 name: "Tables 2-3 (bench protocol): meta-initialization vs DSL, random init"
 description: >-
