@@ -7,7 +7,7 @@ from the ImageNet stand-in against DSL from random initialisation (same seeds: s
                                      docs/grids/bench_tables23/results.csv:dsl [metric]
 
 Prints, per encoder and train → test set the two grids share, over the seeds both have: both
-means ± std, the paired difference in % of the second (95 % bootstrap interval), the seeds where
+means ± std, the paired difference in % of the second (95 % paired-t interval), the seeds where
 the first is worse, the paired t and Wilcoxon p-values (unadjusted), and the smallest difference
 the paired t-test would detect with 80 % power at this spread and number of seeds (α = 0.05).
 """

@@ -3,7 +3,7 @@
     python examples/forest_plot.py [GRIDS_FOLDER] [OUT.png]
 
 Defaults: docs/grids and docs/results_forest.png. Each row is a comparison's mean paired Δ AbsRel
-(% of the baseline) with its 95 % bootstrap interval, computed as the grids' tables.md compute
+(% of the baseline) with its 95 % paired-t interval, computed as the grids' tables.md compute
 their Δ cells (depth_recipes.ablate.forest), the paper's Δ marked beside it; it prints the rows too.
 """
 

@@ -2,17 +2,15 @@
 
 Each folder is one pair (or more) of variants trained on the same views, rays and
 initialisation, so differences are taken within a folder and summarised over folders: the mean
-difference and a percentile bootstrap interval over the folders (resampled with replacement).
+difference and its paired Student-t interval over the folders (`depth_recipes.stats`, the interval
+the t-test's p belongs to).
 """
 
 from __future__ import annotations
 
 import os
-import statistics
 from collections.abc import Sequence
 from pathlib import Path
-
-import torch
 
 __all__ = ["load_results", "paired_difference"]
 
@@ -42,22 +40,22 @@ def _read_results(path: Path) -> dict[str, dict]:
 
 def paired_difference(results: dict[str, dict[str, dict]], baseline: str, treated: str, metric: str, *,
                       resamples: int = 10_000, confidence: float = 0.95, seed: int = 0) -> dict[str, float]:
-    """``treated − baseline`` of ``metric`` per folder: mean, bootstrap interval, wins, count.
+    """``treated − baseline`` of ``metric`` per folder: mean, paired-t interval (``low``, ``high``),
+    the paired t-test's and the sign-flip test's p (``p_t``, ``p_perm``; None where undefined),
+    wins, count and spread. ``resamples`` and ``seed``: the sign-flip test's sample above 16 folders.
 
     ``wins`` counts folders where the treated variant is better (higher PSNR/SSIM, lower errors).
     """
-    if not 0 < confidence < 1:
-        raise ValueError(f"Invalid confidence: {confidence}")
+    from ..stats import paired_comparison
+
     pairs = [r for r in results.values() if baseline in r and treated in r]
     if not pairs:
         raise ValueError(f"No folder holds both {baseline!r} and {treated!r}")
-    diffs = torch.tensor([r[treated][metric] - r[baseline][metric] for r in pairs], dtype=torch.float64)
-    g = torch.Generator().manual_seed(seed)
-    picks = torch.randint(0, len(diffs), (resamples, len(diffs)), generator=g)
-    means = diffs[picks].mean(1)
-    tail = (1 - confidence) / 2
-    low, high = torch.quantile(means, torch.tensor([tail, 1 - tail], dtype=torch.float64)).tolist()
+    comparison = paired_comparison([r[treated][metric] for r in pairs], [r[baseline][metric] for r in pairs],
+                                   confidence=confidence, resamples=resamples, seed=seed)
+    diffs = [r[treated][metric] - r[baseline][metric] for r in pairs]
     higher_is_better = metric in ("psnr", "ssim")
-    wins = int(((diffs > 0) if higher_is_better else (diffs < 0)).sum())
-    return {"mean": float(diffs.mean()), "low": low, "high": high, "wins": wins, "n": len(diffs),
-            "std": statistics.stdev(diffs.tolist()) if len(diffs) > 1 else 0.0}
+    wins = sum(1 for d in diffs if (d > 0 if higher_is_better else d < 0))
+    return {"mean": comparison.mean_diff, "low": comparison.ci_low, "high": comparison.ci_high,
+            "p_t": comparison.p_t, "p_perm": comparison.p_perm, "wins": wins, "n": comparison.n,
+            "std": comparison.spread}
