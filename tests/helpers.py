@@ -66,3 +66,19 @@ def edit_wrapper_header(state_dict: dict, drop: str | None = None, **changes) ->
         group[key] = {**group[key], **changes}
         if drop is not None:
             del group[key][drop]
+
+
+def session_settings() -> None:
+    """The suite's hypothesis profiles (``HYPOTHESIS_PROFILE``'s loaded, ``ci`` by default) and
+    torch.backends flags settable, as a test process starts, and again after importing
+    ``torch.testing._internal``, which loads a hypothesis profile of its own (re-registering
+    ``dev``) and forbids setting torch.backends flags outside a context manager."""
+    import os
+
+    import torch
+    from hypothesis import HealthCheck, settings
+
+    settings.register_profile("ci", deadline=None, max_examples=25, suppress_health_check=[HealthCheck.too_slow])
+    settings.register_profile("dev", deadline=None, max_examples=200)
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+    torch.backends.flags_frozen.__globals__["__allow_nonbracketed_mutation_flag"] = True  # what it reads

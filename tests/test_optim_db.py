@@ -41,6 +41,10 @@ from torch.testing._internal.common_optimizers import optim_db  # noqa: E402
 
 from reptile_opt import FirstOrderMAML, GradientAccumulation, ReptileOptimizer  # noqa: E402
 
+from .helpers import session_settings  # noqa: E402
+
+session_settings()  # what importing torch.testing._internal changed, put back for the other modules
+
 OPTIMS = [info for info in optim_db if not info.step_requires_closure and not info.only_supports_sparse_grads]
 DTYPES = (torch.float32, torch.float64)
 # Each wrapper mid-update after 5 steps: Reptile L = 3, FOMAML L = 2 (3 step() calls a
