@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .paper import PAPER_ABS_REL, paper_change
 from .tables import Comparison, compare_methods
 
 if TYPE_CHECKING:
@@ -26,24 +27,7 @@ if TYPE_CHECKING:
 __all__ = ["ForestRow", "read_results", "scores", "forest_rows", "forest_figure", "paper_change", "PAPER_ABS_REL",
            "results_rows", "results_figure"]
 
-# The paper's AbsRel, (baseline, treated), as docs/results.md quotes them: Table 1 (ConvNeXt-base,
-# meta-only against DSL) and Tables 2-3 (ConvNeXt-base, +Meta against DSL), by (train, test).
-PAPER_ABS_REL: dict[str, dict[tuple[str, str], tuple[float, float]]] = {
-    "table1": {("synthetic/replica", "synthetic/va"): (0.538, 0.430),
-               ("synthetic/hm3d", "synthetic/va"): (0.456, 0.369)},
-    "tables23": {("synthetic/hm3d", "synthetic/va"): (0.176, 0.163),
-                 ("synthetic/hm3d", "synthetic/nyu"): (0.208, 0.199),
-                 ("synthetic/hm3d", "synthetic/replica"): (0.134, 0.117)},
-}
-"""The paper's AbsRel as (baseline, treated), by table (`table1`, `tables23`) and (train, test) pair:
-the marks the forest plot draws beside our Δ."""
-
 SHORT_NAMES = {"hm3d": "HM3D", "va": "VA", "nyu": "NYU", "replica": "Replica", "hypersim": "Hypersim"}
-
-
-def paper_change(baseline: float, treated: float) -> float:
-    """The paper's Δ in % of its baseline, as ours is stated."""
-    return 100.0 * (treated - baseline) / baseline
 
 
 def _short(dataset: str) -> str:

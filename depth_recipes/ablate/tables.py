@@ -14,6 +14,7 @@ from ..gates import GATES, constant_scores
 from ..reporting import ERROR_VARIANCE, TABLE_METRICS, Table, delta_header, format_values
 from ..stats import PairedComparison, holm, paired_comparison
 from .collect import GridState, cell_folder, grid_state
+from .paper import PAPER_ABS_REL, paper_change
 from .schema import TREATED_RECIPES, Cell, Grid
 
 __all__ = ["Comparison", "GridTable", "summarize", "compare_methods", "ablation_table", "delta_table", "grid_tables",
@@ -142,9 +143,8 @@ def paper_delta(grid: Grid, treated: str, baseline: str, train: str, test: str) 
     """The paper's AbsRel Δ (% of its baseline) for the grid's ``treated`` vs ``baseline`` on
     ``train`` → ``test``, where the grid runs the paper's comparison there: meta_only (Table 1) or
     meta_init (Tables 2-3) as the paper runs them against plain DSL
-    (`depth_recipes.ablate.forest.PAPER_ABS_REL`); None elsewhere (a compute-matched DSL, a
+    (`depth_recipes.ablate.paper.PAPER_ABS_REL`); None elsewhere (a compute-matched DSL, a
     variant with its own overrides, a pair the paper does not report)."""
-    from .forest import PAPER_ABS_REL, paper_change
 
     t, b = grid.method(treated), grid.method(baseline)
     if t.recipe not in TREATED_RECIPES or t.overrides or b.recipe != "supervised" or b.overrides or b.match:
