@@ -18,6 +18,12 @@ from .helpers import small_model
 STEPS = 12
 
 
+@pytest.fixture(autouse=True)
+def eager_kron(monkeypatch):
+    """Kron torch.compiles its helpers per parameter shape (seconds each on a CPU); eager here."""
+    monkeypatch.setattr("timm.optim.kron.has_dynamo", False)
+
+
 def data(steps=STEPS, seed=0):
     g = torch.Generator().manual_seed(seed)
     return [(torch.randn(4, 3, generator=g), torch.randn(4, 1, generator=g)) for _ in range(steps)]
