@@ -39,11 +39,13 @@ PATTERNS = {
     '"here" for the machine': re.compile(
         r"\b(?:measured|measurable|installed|available|piloted|timed|builds?|built|ran|run|hub|GPU|CPU|"
         r"a step|as good|learns?(?: to the gates)?|spread measured) here\b"
-        r"|\b(?:builds?|install(?:s|ed)?)\b(?:[^.;|]|\.\d){0,30}\bhere\b|\bhere \((?:default|ours)\)|\|\s*here\s*(?:\(|\|)", re.I),
+        r"|\b(?:builds?|install(?:s|ed)?)\b(?:[^.;|]|\.\d){0,30}\bhere\b"
+        r"|\bhere \((?:default|ours)\)|\|\s*here\s*(?:\(|\|)", re.I),
     "a load average": re.compile(r"\bload average|\buptime\b|\b\d+[–-]\d+ other processes|"
                                  r"shared by (?:about )?\w+ (?:other )?processes", re.I),
     "a session or round of work": re.compile(
-        r"\bsessions?\b|\b(?:this|previous|last|earlier|next|that|an earlier|the first|one|each) rounds?(?:'s)?\b(?! trip)"
+        r"\bsessions?\b"
+        r"|\b(?:this|previous|last|earlier|next|that|an earlier|the first|one|each) rounds?(?:'s)?\b(?! trip)"
         r"|\brounds? of (?:work|fixes|review)", re.I),
     "the history of the work": re.compile(r"\bwhat we tried\b|\bmachine time\b", re.I),
 }
