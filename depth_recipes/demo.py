@@ -105,7 +105,7 @@ def _verdict(results: dict, zero_shot: list[str]) -> str:
     return (f"Against the compute-matched DSL, +Meta changes zero-shot AbsRel by {matched} on "
             f"{', '.join(zero_shot)} (against plain DSL: {plain}); it is better on {wins} of {len(zero_shot)}. "
             "One seed per method gives no interval: differences of a few percent are within what another seed "
-            "moves, so read this as the pipeline at work and take the evidence from the paired 5-seed grids "
+            "moves, so read this as the pipeline at work and take the evidence from the paired-seed grids (5–6 seeds) "
             "in docs/results.md.")
 
 
