@@ -82,3 +82,21 @@ def session_settings() -> None:
     settings.register_profile("dev", deadline=None, max_examples=200)
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
     torch.backends.flags_frozen.__globals__["__allow_nonbracketed_mutation_flag"] = True  # what it reads
+
+
+def assert_same(a, b, where="state_dict"):
+    """Equal containers, tensors equal bit for bit (NaN where NaN), other values ==."""
+    assert type(a) is type(b), f"{where}: {type(a).__name__} vs {type(b).__name__}"
+    if isinstance(a, dict):
+        assert list(a) == list(b), f"{where}: keys {list(a)} vs {list(b)}"
+        for key in a:
+            assert_same(a[key], b[key], f"{where}[{key!r}]")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), f"{where}: {len(a)} vs {len(b)} items"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert (a.dtype, a.shape) == (b.dtype, b.shape), f"{where}: {a.dtype}, {a.shape} vs {b.dtype}, {b.shape}"
+        assert bool(((a == b) | (a.isnan() & b.isnan())).all()), f"{where}: {a} vs {b}"
+    else:
+        assert a == b, f"{where}: {a!r} vs {b!r}"

@@ -41,7 +41,7 @@ from torch.testing._internal.common_optimizers import optim_db  # noqa: E402
 
 from reptile_opt import FirstOrderMAML, GradientAccumulation, ReptileOptimizer  # noqa: E402
 
-from .helpers import session_settings  # noqa: E402
+from .helpers import assert_same, session_settings  # noqa: E402
 
 session_settings()  # what importing torch.testing._internal changed, put back for the other modules
 
@@ -99,24 +99,6 @@ def train(opt, params, xs, create_graph=False):
         opt.zero_grad()
         loss_of(params, x, create_graph)
         opt.step()
-
-
-def assert_same(a, b, where="state_dict"):
-    """Equal containers, tensors equal bit for bit (NaN where NaN), other values ==."""
-    assert type(a) is type(b), f"{where}: {type(a).__name__} vs {type(b).__name__}"
-    if isinstance(a, dict):
-        assert list(a) == list(b), f"{where}: keys {list(a)} vs {list(b)}"
-        for key in a:
-            assert_same(a[key], b[key], f"{where}[{key!r}]")
-    elif isinstance(a, list | tuple):
-        assert len(a) == len(b), f"{where}: {len(a)} vs {len(b)} items"
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, torch.Tensor):
-        assert (a.dtype, a.shape) == (b.dtype, b.shape), f"{where}: {a.dtype}, {a.shape} vs {b.dtype}, {b.shape}"
-        assert bool(((a == b) | (a.isnan() & b.isnan())).all()), f"{where}: {a} vs {b}"
-    else:
-        assert a == b, f"{where}: {a!r} vs {b!r}"
 
 
 def assert_params_equal(a, b, where):

@@ -37,6 +37,8 @@ from timm.optim import OptimInfo, create_optimizer_v2, get_optimizer_class, get_
 import reptile_opt.integrations.timm as reptile_timm  # noqa: E402  (registers the names)
 from reptile_opt import ReptileOptimizer  # noqa: E402
 
+from .helpers import assert_same  # noqa: E402
+
 NAMES = list_optimizers("reptile_*")
 BUILT_HERE = [n for n in NAMES if not any(fnmatch.fnmatch(n, "reptile_" + p) for p in ("fused*", "bnb*", "kron*"))]
 FIRST_ORDER = [n for n in BUILT_HERE if not get_optimizer_info(n).second_order]
@@ -69,24 +71,6 @@ def eager_kron(monkeypatch):
 
 def inner_name(name):
     return name[len(reptile_timm.PREFIX):]
-
-
-def assert_same(a, b, where="state_dict"):
-    """Equal containers, tensors equal bit for bit (NaN where NaN), other values ==."""
-    assert type(a) is type(b), f"{where}: {type(a).__name__} vs {type(b).__name__}"
-    if isinstance(a, dict):
-        assert list(a) == list(b), f"{where}: keys {list(a)} vs {list(b)}"
-        for key in a:
-            assert_same(a[key], b[key], f"{where}[{key!r}]")
-    elif isinstance(a, list | tuple):
-        assert len(a) == len(b), f"{where}: {len(a)} vs {len(b)} items"
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, torch.Tensor):
-        assert (a.dtype, a.shape) == (b.dtype, b.shape), f"{where}: {a.dtype}, {a.shape} vs {b.dtype}, {b.shape}"
-        assert torch.equal(a, b) or bool(((a == b) | (a.isnan() & b.isnan())).all()), f"{where}: {a} vs {b}"
-    else:
-        assert a == b, f"{where}: {a!r} vs {b!r}"
 
 
 # timm's three param layouts, each a constructor (weight, bias) -> optimizer.
@@ -193,9 +177,9 @@ def test_basic_cases_lower_the_loss(name):
             assert closure(optimizer).item() < initial, (layout, non_contiguous)
 
 
-def primed_and_resumed(name, layout):
-    """timm's _test_state_dict: an optimizer primed 20 steps, a second one on cloned parameters
-    loading a deep copy of its state_dict, both stepped 20 more in lockstep, bit for bit."""
+def primed(name, layout):
+    """An optimizer of ``name`` over timm's linear problem in ``layout``, stepped 20 times: it, its
+    constructor, (weight, bias, input) and its closure."""
     torch.manual_seed(0)
     weight, bias, input = Parameter(torch.randn(10, 5)), Parameter(torch.randn(10)), torch.randn(5)
     build = constructor(name, layout)
@@ -203,6 +187,13 @@ def primed_and_resumed(name, layout):
     closure = functools.partial(linear_problem(weight, bias, input), optimizer)
     for _ in range(20):
         optimizer.step(closure)
+    return optimizer, build, (weight, bias, input), closure
+
+
+def primed_and_resumed(name, layout):
+    """timm's _test_state_dict: an optimizer primed 20 steps, a second one on cloned parameters
+    loading a deep copy of its state_dict, both stepped 20 more in lockstep, bit for bit."""
+    optimizer, build, (weight, bias, input), closure = primed(name, layout)
     with torch.no_grad():
         weight_c, bias_c = Parameter(weight.clone().detach()), Parameter(bias.clone().detach())
     optimizer_c = build(weight_c, bias_c)
@@ -236,13 +227,7 @@ def test_a_repeated_param_group_has_the_same_representation(name):
     from a primed one's state_dict: the repeated last group is saved as the original's last group.
     (The lockstep steps between are the test above's.)"""
     for layout in LAYOUTS:
-        torch.manual_seed(0)
-        weight, bias, input = Parameter(torch.randn(10, 5)), Parameter(torch.randn(10)), torch.randn(5)
-        build = constructor(name, layout)
-        optimizer = build(weight, bias)
-        closure = functools.partial(linear_problem(weight, bias, input), optimizer)
-        for _ in range(20):
-            optimizer.step(closure)
+        optimizer, build, (weight, bias, _), _ = primed(name, layout)
         optimizer_c = build(Parameter(weight.detach().clone()), Parameter(bias.detach().clone()))
         optimizer_c.load_state_dict(copy.deepcopy(optimizer.state_dict()))
         optimizer_c.param_groups.extend(optimizer_c.param_groups)
