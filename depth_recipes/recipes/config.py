@@ -188,8 +188,8 @@ def _check(config: RecipeConfig) -> None:
                           f"split); train on one of: {trainable}")
     for name, options in config.data.options.items():  # a misspelled name would be ignored
         if name not in list_datasets():
-            close = difflib.get_close_matches(str(name), list_datasets(), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            close = _closest(name, list_datasets())
+            hint = f" (did you mean {close!r}?)" if close else ""
             raise ConfigError(f"Unknown dataset {name!r} in data.options{hint}; valid: {', '.join(list_datasets())}")
         if not isinstance(options, Mapping):
             raise ConfigError(f"Invalid data.options.{name}: {options!r} (expected a mapping of loader options)")
@@ -219,6 +219,12 @@ def _loader_keywords(name: str) -> set[str] | None:
     return keys - {"split", "preset"}
 
 
+def _closest(key: object, names: Iterable[str]) -> str | None:
+    """The name closest to a mistyped ``key`` (difflib), for a "did you mean" hint."""
+    close = difflib.get_close_matches(str(key), sorted(names), n=1)
+    return close[0] if close else None
+
+
 def _check_options(name: str, options: Mapping[str, Any]) -> None:
     """Every key of ``data.options.NAME`` is one its loader takes: checked for every named dataset,
     those the run does not train or test on too (a later `eval` would meet the typo)."""
@@ -227,8 +233,8 @@ def _check_options(name: str, options: Mapping[str, Any]) -> None:
         return
     for key in options:
         if key not in keywords:
-            close = difflib.get_close_matches(str(key), sorted(keywords), n=1)
-            hint = f"did you mean {close[0]!r}? " if close else ""
+            close = _closest(key, keywords)
+            hint = f"did you mean {close!r}? " if close else ""
             raise ConfigError(f"Invalid data.options.{name}: {name}'s loader takes no {key!r} ({hint}it takes: "
                               f"{', '.join(sorted(keywords))})")
 
@@ -310,8 +316,8 @@ def _check_encoder_args(args: Mapping[str, Any], encoder: str) -> None:
         name, keywords = known
         for key in args:
             if key not in keywords:
-                close = difflib.get_close_matches(str(key), sorted(keywords), n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
+                close = _closest(key, keywords)
+                hint = f"; did you mean {close!r}?" if close else ""
                 raise ConfigError(f"Invalid model.encoder_args key {key!r}: {encoder} (timm {name}) takes no such "
                                   f"argument{hint}")
 
